@@ -1,0 +1,92 @@
+"""Training curves from run folders' metrics.csv, as PNG (headless matplotlib)."""
+
+from __future__ import annotations
+
+import csv
+import math
+from pathlib import Path
+
+from polymimic.errors import UserError
+
+
+def read_metrics(run_dir: str | Path) -> list[dict[str, float]]:
+    path = Path(run_dir) / "metrics.csv"
+    if not path.is_file():
+        raise UserError(f"{path}: no metrics.csv in run folder {run_dir}")
+    rows = []
+    with open(path, newline="") as f:
+        for r in csv.DictReader(f):
+            row = {}
+            for k, v in r.items():
+                try:
+                    row[k] = float(v) if v not in ("", None) else math.nan
+                except ValueError:
+                    row[k] = math.nan
+            rows.append(row)
+    if not rows:
+        raise UserError(f"{path}: metrics.csv is empty")
+    return rows
+
+
+def _series(rows, x: str, y: str):
+    pts = [(r[x], r[y]) for r in rows if y in r and not math.isnan(r.get(y, math.nan))]
+    return [p[0] for p in pts], [p[1] for p in pts]
+
+
+def plot_runs(run_dirs: list[str | Path], out: str | Path, x: str = "iteration") -> Path:
+    """One PNG: eval success, eval gt_err, mean reward and each reward term against x."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    runs = {Path(d).name or str(d): read_metrics(d) for d in run_dirs}
+    terms = sorted({k for rows in runs.values() for k in rows[0] if k.startswith("r_")})
+    panels = ["eval_success", "eval_gt_err", "reward", *terms]
+    ncol = 3
+    nrow = math.ceil(len(panels) / ncol)
+    fig, axes = plt.subplots(nrow, ncol, figsize=(5 * ncol, 3.2 * nrow), squeeze=False)
+    for ax, key in zip(axes.flat, panels, strict=False):
+        for name, rows in runs.items():
+            xs, ys = _series(rows, x, key)
+            if xs:
+                ax.plot(xs, ys, label=name, marker="o" if key.startswith("eval") else None, ms=3)
+        ax.set_title(key)
+        ax.set_xlabel("epoch" if x == "iteration" else x)
+        ax.grid(alpha=0.3)
+        if key == "eval_gt_err":
+            ax.set_ylabel("m")
+    for ax in list(axes.flat)[len(panels) :]:
+        ax.axis("off")
+    axes[0, 0].legend(fontsize=8)
+    fig.tight_layout()
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=100)
+    plt.close(fig)
+    return out
+
+
+def plot_success(run_dirs: dict[str, str | Path], out: str | Path, title: str = "") -> Path:
+    """Tracking success rate against epoch for several runs (the paper's Figures 2-5)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for label, d in run_dirs.items():
+        xs, ys = _series(read_metrics(d), "iteration", "eval_success")
+        ax.plot(xs, ys, marker="o", ms=3, label=label)
+    ax.set_xlabel("epoch")
+    ax.set_ylabel("tracking success rate")
+    ax.set_ylim(-0.05, 1.05)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    ax.set_title(title)
+    fig.tight_layout()
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=100)
+    plt.close(fig)
+    return out

@@ -1,0 +1,182 @@
+"""PPO for the batched tracking environment: rollout storage, GAE, the clipped update.
+
+Our own (about 200 lines) rather than rsl-rl-lib's: rsl-rl 5.5 hard-codes NCCL and cuda devices
+in its multi-process path (so data-parallel training on CPU with gloo is impossible through it),
+its Distillation has neither a BC/DAgger mix ratio nor an NLL loss, and we want bf16 autocast for
+the CPU update. The update rules follow the anchors (anchors_method.md section 8).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from polymimic.learn.networks import Actor, Critic, ObsNormalizer
+
+
+@dataclass
+class PPOConfig:
+    horizon: int = 32  # control steps per env per iteration
+    gamma: float = 0.99
+    lam: float = 0.95
+    clip: float = 0.2
+    epochs: int = 5
+    minibatches: int = 4
+    actor_lr: float = 2e-5
+    critic_lr: float = 1e-4
+    max_grad_norm: float = 50.0
+    value_coef: float = 1.0
+    bounds_coef: float = 0.0  # quadratic penalty on |mean| > 1 (absolute action mode)
+    desired_kl: float | None = None  # adaptive actor lr (rsl-rl style) when set
+    normalize_values: bool = True
+    bf16: bool = False  # bf16 autocast for the update (AMX on recent x86 CPUs)
+
+
+def compute_gae(
+    rewards: torch.Tensor,  # [T, N]
+    values: torch.Tensor,  # [T, N] V(s_t)
+    next_values: torch.Tensor,  # [T, N] V(s_{t+1}) of the *pre-reset* next state
+    terminated: torch.Tensor,  # [T, N] bool: true failure, no bootstrap
+    done: torch.Tensor,  # [T, N] bool: episode ended (terminated or truncated)
+    gamma: float,
+    lam: float,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Generalised advantage estimation with bootstrapping through truncations.
+
+    A truncated step bootstraps from V(s_{t+1}) of its own final state; a terminated step does
+    not; neither lets the advantage recursion cross into the next episode.
+    """
+    T = rewards.shape[0]
+    adv = torch.zeros_like(rewards)
+    last = torch.zeros_like(rewards[0])
+    not_term = (~terminated).to(rewards.dtype)
+    not_done = (~done).to(rewards.dtype)
+    for t in reversed(range(T)):
+        delta = rewards[t] + gamma * next_values[t] * not_term[t] - values[t]
+        last = delta + gamma * lam * not_done[t] * last
+        adv[t] = last
+    return adv, adv + values
+
+
+class RolloutBuffer:
+    def __init__(self, horizon: int, num_envs: int, obs_dim: int, act_dim: int):
+        z = lambda *s: torch.zeros(horizon, num_envs, *s)  # noqa: E731
+        self.obs = z(obs_dim)
+        self.actions = z(act_dim)
+        self.log_probs = z()
+        self.rewards = z()
+        self.values = z()
+        self.next_values = z()
+        self.terminated = torch.zeros(horizon, num_envs, dtype=torch.bool)
+        self.done = torch.zeros(horizon, num_envs, dtype=torch.bool)
+        self.step = 0
+
+    def add(self, obs, actions, log_probs, rewards, values, next_values, terminated, done):
+        t = self.step
+        self.obs[t] = obs
+        self.actions[t] = actions
+        self.log_probs[t] = log_probs
+        self.rewards[t] = rewards
+        self.values[t] = values
+        self.next_values[t] = next_values
+        self.terminated[t] = terminated
+        self.done[t] = done
+        self.step += 1
+
+
+class PPO:
+    def __init__(self, actor: Actor, critic: Critic, cfg: PPOConfig):
+        self.actor, self.critic, self.cfg = actor, critic, cfg
+        self.actor_opt = torch.optim.Adam(actor.net.parameters(), lr=cfg.actor_lr)
+        self.critic_opt = torch.optim.Adam(critic.net.parameters(), lr=cfg.critic_lr)
+        self.value_norm = ObsNormalizer(1, clip=1e9)  # running stats of the value targets
+
+    # critic in "return units"
+    def value(self, obs: torch.Tensor) -> torch.Tensor:
+        v = self.critic(obs)
+        if self.cfg.normalize_values:
+            v = v * torch.sqrt(self.value_norm.var + 1e-5) + self.value_norm.mean
+        return v
+
+    def update(self, buf: RolloutBuffer) -> dict[str, float]:
+        cfg = self.cfg
+        adv, returns = compute_gae(
+            buf.rewards, buf.values, buf.next_values, buf.terminated, buf.done, cfg.gamma, cfg.lam
+        )
+        obs = buf.obs.flatten(0, 1)
+        actions = buf.actions.flatten(0, 1)
+        old_logp = buf.log_probs.flatten(0, 1)
+        adv = adv.flatten()
+        adv = (adv - adv.mean()) / (adv.std() + 1e-8)
+        returns = returns.flatten()
+        if cfg.normalize_values:
+            self.value_norm.update(returns[:, None])
+            targets = (returns - self.value_norm.mean) / torch.sqrt(self.value_norm.var + 1e-5)
+        else:
+            targets = returns
+        n = obs.shape[0]
+        mb = max(n // cfg.minibatches, 1)
+        stats = {"actor_loss": 0.0, "value_loss": 0.0, "kl": 0.0, "clip_frac": 0.0}
+        count = 0
+        for _ in range(cfg.epochs):
+            perm = torch.randperm(n)
+            for i in range(0, n - mb + 1, mb):
+                idx = perm[i : i + mb]
+                with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
+                    mean, std = self.actor.act(obs[idx])
+                    v = self.critic(obs[idx])
+                mean, v = mean.float(), v.float()
+                std = std.float()
+                var = std * std
+                logp = (-((actions[idx] - mean) ** 2) / (2 * var) - torch.log(std)).sum(-1)
+                logp = logp - 0.5 * actions.shape[-1] * 1.8378770664093453  # log(2 pi)
+                ratio = torch.exp(logp - old_logp[idx])
+                a = adv[idx]
+                surr = torch.min(ratio * a, ratio.clamp(1 - cfg.clip, 1 + cfg.clip) * a)
+                actor_loss = -surr.mean()
+                if cfg.bounds_coef > 0:
+                    excess = (mean.abs() - 1.0).clamp_min(0)
+                    actor_loss = actor_loss + cfg.bounds_coef * (excess**2).sum(-1).mean()
+                value_loss = (v - targets[idx]).pow(2).mean()
+                self.actor_opt.zero_grad(set_to_none=True)
+                self.critic_opt.zero_grad(set_to_none=True)
+                (actor_loss + cfg.value_coef * value_loss).backward()
+                torch.nn.utils.clip_grad_norm_(self.actor.net.parameters(), cfg.max_grad_norm)
+                torch.nn.utils.clip_grad_norm_(self.critic.net.parameters(), cfg.max_grad_norm)
+                self.actor_opt.step()
+                self.critic_opt.step()
+                with torch.no_grad():
+                    log_ratio = logp - old_logp[idx]
+                    kl = ((ratio - 1) - log_ratio).mean().item()
+                    stats["kl"] += kl
+                    stats["clip_frac"] += ((ratio - 1).abs() > cfg.clip).float().mean().item()
+                stats["actor_loss"] += actor_loss.item()
+                stats["value_loss"] += value_loss.item()
+                count += 1
+                if cfg.desired_kl is not None:
+                    self._adapt_lr(kl)
+        out = {k: v / max(count, 1) for k, v in stats.items()}
+        out["actor_lr"] = self.actor_opt.param_groups[0]["lr"]
+        return out
+
+    def _adapt_lr(self, kl: float) -> None:
+        lr = self.actor_opt.param_groups[0]["lr"]
+        if kl > 2.0 * self.cfg.desired_kl:
+            lr = max(lr / 1.5, 1e-6)
+        elif kl < 0.5 * self.cfg.desired_kl:
+            lr = min(lr * 1.5, 1e-2)
+        for g in self.actor_opt.param_groups:
+            g["lr"] = lr
+
+    def state_dict(self) -> dict:
+        return {
+            "actor_opt": self.actor_opt.state_dict(),
+            "critic_opt": self.critic_opt.state_dict(),
+            "value_norm": self.value_norm.state_dict(),
+        }
+
+    def load_state_dict(self, sd: dict) -> None:
+        self.actor_opt.load_state_dict(sd["actor_opt"])
+        self.critic_opt.load_state_dict(sd["critic_opt"])
+        self.value_norm.load_state_dict(sd["value_norm"])

@@ -1,0 +1,314 @@
+"""The PPO training loop shared by stage 1 (one clip per expert) and stage 3 (all clips).
+
+A run lives in one folder: ``config.json`` (resolved), ``checkpoints/last.pt`` and ``best.pt``
+(atomic), ``metrics.csv``, ``tb/`` (TensorBoard) and ``eval.json``. ``resume=True`` continues
+from ``checkpoints/last.pt`` with nothing lost beyond it.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import time
+from pathlib import Path
+
+import torch
+from tqdm import tqdm
+
+from polymimic.errors import UserError
+from polymimic.learn.checkpoint import load_checkpoint, save_checkpoint
+from polymimic.learn.config import TrainConfig, config_from_dict, config_to_dict
+from polymimic.learn.networks import Actor, Critic, gaussian_log_prob
+from polymimic.learn.ppo import PPO, RolloutBuffer
+from polymimic.motion.clip import atomic_write
+
+
+def make_env(cfg: TrainConfig, num_envs: int, eval_mode: bool = False):
+    from polymimic.env.tracking import TrackingEnv, TrackingEnvConfig
+    from polymimic.motion.library import MotionLibrary
+
+    try:
+        env_cfg = TrackingEnvConfig(**cfg.env)
+    except TypeError as e:
+        raise UserError(f"bad env config {cfg.env}: {e}") from None
+    library = MotionLibrary.from_names(list(cfg.clips))
+    return TrackingEnv(library, num_envs=num_envs, config=env_cfg, eval_mode=eval_mode)
+
+
+def build_actor(cfg: TrainConfig, obs_dim: int, act_dim: int) -> Actor:
+    p = cfg.policy
+    return Actor(
+        obs_dim, act_dim, tuple(p.actor_hidden), p.activation, p.action_std, p.init_output_scale
+    )
+
+
+def build_critic(cfg: TrainConfig, obs_dim: int) -> Critic:
+    return Critic(obs_dim, tuple(cfg.policy.critic_hidden), cfg.policy.activation)
+
+
+class MetricsLog:
+    """metrics.csv with a fixed header from the first row; truncated to a checkpoint on resume."""
+
+    def __init__(self, path: Path, keep_until_iteration: int | None = None):
+        self.path = path
+        self.header: list[str] | None = None
+        if path.exists() and keep_until_iteration is not None:
+            with open(path, newline="") as f:
+                rows = list(csv.DictReader(f))
+            rows = [r for r in rows if int(float(r["iteration"])) <= keep_until_iteration]
+            if rows:
+                self.header = list(rows[0].keys())
+                with open(path, "w", newline="") as f:
+                    w = csv.DictWriter(f, fieldnames=self.header)
+                    w.writeheader()
+                    w.writerows(rows)
+            else:
+                path.unlink()
+        elif path.exists():
+            path.unlink()
+
+    def write(self, row: dict) -> None:
+        new = self.header is None
+        if new:
+            self.header = list(row.keys())
+        with open(self.path, "a", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=self.header, extrasaction="ignore")
+            if new:
+                w.writeheader()
+            w.writerow(row)
+
+
+class PPOTrainer:
+    def __init__(
+        self,
+        cfg: TrainConfig,
+        run_dir: str | Path,
+        resume: bool = False,
+        init_checkpoint: str | Path | None = None,
+        kind: str = "expert",
+        show_progress: bool = True,
+    ):
+        self.run_dir = Path(run_dir)
+        self.ckpt_dir = self.run_dir / "checkpoints"
+        self.kind = kind
+        self.show_progress = show_progress
+        last = self.ckpt_dir / "last.pt"
+        state = None
+        if resume:
+            if not last.exists():
+                raise UserError(f"{last}: nothing to resume (no checkpoint in {self.run_dir})")
+            state = load_checkpoint(last)
+            cfg = config_from_dict(state["config"])
+        elif last.exists():
+            raise UserError(
+                f"{self.run_dir}: run folder has a checkpoint; use --resume or a new --run"
+            )
+        self.cfg = cfg
+        if cfg.threads:
+            torch.set_num_threads(cfg.threads)
+        torch.manual_seed(cfg.seed)
+        self.env = make_env(cfg, cfg.num_envs)
+        self.obs_layout = self.env.obs_layout
+        obs_dim, act_dim = self.env.obs_dim, self.env.act_dim
+        self.actor = build_actor(cfg, obs_dim, act_dim)
+        self.critic = build_critic(cfg, obs_dim)
+        self.ppo = PPO(self.actor, self.critic, cfg.ppo)
+        self.iteration = 0
+        self.samples = 0
+        self.wall = 0.0
+        self.best: dict | None = None
+        if init_checkpoint is not None:
+            self._init_from(init_checkpoint)
+        if state is not None:
+            self._restore(state)
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        cfg_json = json.dumps(config_to_dict(cfg), indent=2)
+        atomic_write(self.run_dir / "config.json", lambda t: Path(t).write_text(cfg_json))
+        self.metrics = MetricsLog(
+            self.run_dir / "metrics.csv", self.iteration if state is not None else None
+        )
+        from torch.utils.tensorboard import SummaryWriter
+
+        self.tb = SummaryWriter(str(self.run_dir / "tb"), purge_step=self.iteration or None)
+
+    # ---------------------------------------------------------------- checkpoints
+    def _init_from(self, path) -> None:
+        """Start from another policy's actor (stage 3 from a distilled student)."""
+        data = load_checkpoint(path, obs_layout=self.obs_layout)
+        self.actor.load_state_dict(data["actor"])
+        if "critic" in data:
+            self.critic.load_state_dict(data["critic"])
+        else:  # no critic in a student: warm-start its normaliser from the actor's
+            self.critic.normalizer.load_state_dict(self.actor.normalizer.state_dict())
+
+    def _restore(self, state: dict) -> None:
+        if state.get("obs_layout") != self.obs_layout:
+            raise UserError("checkpoint observation layout differs from this environment's")
+        self.actor.load_state_dict(state["actor"])
+        self.critic.load_state_dict(state["critic"])
+        self.ppo.load_state_dict(state["ppo"])
+        self.iteration = int(state["iteration"])
+        self.samples = int(state["samples"])
+        self.wall = float(state.get("wall_s", 0.0))
+        self.best = json.loads(state["best"]) if state.get("best") else None
+        torch.set_rng_state(state["rng"])
+
+    def payload(self) -> dict:
+        return {
+            "kind": self.kind,
+            "config": config_to_dict(self.cfg),
+            "clips": list(self.cfg.clips),
+            "obs_layout": self.obs_layout,
+            "sim": self.env.sim_info,
+            "actor": self.actor.state_dict(),
+            "critic": self.critic.state_dict(),
+            "ppo": self.ppo.state_dict(),
+            "iteration": self.iteration,
+            "samples": self.samples,
+            "wall_s": self.wall,
+            "best": json.dumps(self.best) if self.best else "",
+            "rng": torch.get_rng_state(),
+        }
+
+    def save(self, name: str = "last.pt") -> Path:
+        return save_checkpoint(self.ckpt_dir / name, self.payload())
+
+    # ---------------------------------------------------------------- loop
+    def collect(self, buf: RolloutBuffer, obs: torch.Tensor):
+        env, actor, ppo = self.env, self.actor, self.ppo
+        ep_stats = {"reward": 0.0, "terminated": 0.0, "truncated": 0.0}
+        term_sums: dict[str, float] = {}
+        with torch.inference_mode():
+            values = ppo.value(obs)
+            for _ in range(buf.rewards.shape[0]):
+                actor.normalizer.update(obs)
+                self.critic.normalizer.update(obs)
+                mean, std = actor.act(obs)
+                actions = mean + std * torch.randn_like(mean)
+                logp = gaussian_log_prob(mean, std, actions)
+                next_obs, reward, terminated, truncated, info = env.step(actions)
+                next_values = ppo.value(next_obs)
+                done = terminated | truncated
+                boot_values = next_values.clone()
+                if done.any() and "final_obs" in info:
+                    boot_values[done] = ppo.value(info["final_obs"][done])
+                buf.add(obs, actions, logp, reward, values, boot_values, terminated, done)
+                ep_stats["reward"] += reward.mean().item()
+                ep_stats["terminated"] += terminated.float().mean().item()
+                ep_stats["truncated"] += truncated.float().mean().item()
+                for k, v in info.get("reward_terms", {}).items():
+                    term_sums[k] = term_sums.get(k, 0.0) + float(v)
+                obs, values = next_obs, next_values
+        T = buf.rewards.shape[0]
+        out = {k: v / T for k, v in ep_stats.items()}
+        out.update({f"r_{k}": v / T for k, v in term_sums.items()})
+        return obs, out
+
+    def evaluate(self) -> dict:
+        from polymimic.eval.evaluate import evaluate_actor
+
+        return evaluate_actor(self.actor, self.cfg, clips=list(self.cfg.clips))
+
+    def _better(self, ev: dict) -> bool:
+        if self.best is None:
+            return True
+        return (ev["success"], -ev["gt_err"]) > (self.best["success"], -self.best["gt_err"])
+
+    def train(self) -> dict:
+        cfg = self.cfg
+        T, N = cfg.ppo.horizon, cfg.num_envs
+        buf = RolloutBuffer(T, N, self.env.obs_dim, self.env.act_dim)
+        obs = self.env.reset()
+        start_wall = self.wall
+        t0 = time.perf_counter()
+        bar = tqdm(
+            total=cfg.max_iterations,
+            initial=self.iteration,
+            desc=f"{self.kind} {','.join(cfg.clips)[:40]}",
+            disable=not self.show_progress,
+            dynamic_ncols=True,
+        )
+        last_eval: dict = {}
+        stop_reason = "max_iterations"
+        while self.iteration < cfg.max_iterations:
+            it_start = time.perf_counter()
+            buf.step = 0
+            obs, roll = self.collect(buf, obs)
+            t_collect = time.perf_counter() - it_start
+            stats = self.ppo.update(buf)
+            t_iter = time.perf_counter() - it_start
+            self.iteration += 1
+            self.samples += T * N
+            self.wall = start_wall + (time.perf_counter() - t0)
+            row = {
+                "iteration": self.iteration,
+                "samples": self.samples,
+                "wall_s": round(self.wall, 2),
+                "samples_per_s": round(T * N / t_iter, 1),
+                "collect_frac": round(t_collect / t_iter, 3),
+                **{k: round(v, 6) for k, v in roll.items()},
+                **{k: round(v, 6) for k, v in stats.items()},
+            }
+            if self.iteration % cfg.eval_every == 0 or self.iteration == cfg.max_iterations:
+                ev = self.evaluate()
+                last_eval = ev
+                row.update(eval_success=ev["success"], eval_gt_err=round(ev["gt_err"], 5))
+                for name, c in ev["clips"].items():
+                    self.tb.add_scalar(f"eval_clip/{name}_gt_err", c["gt_err"], self.iteration)
+                if self._better(ev):
+                    self.best = {
+                        "iteration": self.iteration,
+                        "samples": self.samples,
+                        "wall_s": self.wall,
+                        "success": ev["success"],
+                        "gt_err": ev["gt_err"],
+                    }
+                    self.save("best.pt")
+                    atomic_write(
+                        self.run_dir / "eval_best.json",
+                        lambda t, ev=ev: Path(t).write_text(json.dumps(ev, indent=2)),
+                    )
+            for k, v in row.items():
+                if k != "iteration" and isinstance(v, int | float) and math.isfinite(v):
+                    self.tb.add_scalar(k, v, self.iteration)
+            self.metrics.write(row)
+            bar.update(1)
+            bar.set_postfix(
+                sps=f"{row['samples_per_s']:.0f}",
+                rew=f"{roll['reward']:.3f}",
+                succ=f"{last_eval.get('success', float('nan')):.2f}",
+                gt=f"{last_eval.get('gt_err', float('nan')):.3f}",
+            )
+            if self.iteration % cfg.save_every == 0:
+                self.save()
+            reached = (
+                cfg.stop_on_success
+                and last_eval.get("success") == 1.0
+                and last_eval.get("gt_err", 1.0) <= cfg.target_gt_err
+                and self.iteration % cfg.eval_every == 0
+            )
+            if reached:
+                stop_reason = "success"
+                break
+            if cfg.max_samples and self.samples >= cfg.max_samples:
+                stop_reason = "max_samples"
+                break
+            if cfg.max_minutes and self.wall >= cfg.max_minutes * 60:
+                stop_reason = "max_minutes"
+                break
+        bar.close()
+        self.save()
+        self.tb.close()
+        summary = {
+            "stop_reason": stop_reason,
+            "iteration": self.iteration,
+            "samples": self.samples,
+            "wall_s": round(self.wall, 1),
+            "best": self.best,
+        }
+        atomic_write(
+            self.run_dir / "summary.json",
+            lambda t: Path(t).write_text(json.dumps(summary, indent=2)),
+        )
+        return summary

@@ -1,0 +1,73 @@
+import math
+
+import torch
+
+from polymimic.learn.networks import Actor, Critic, ObsNormalizer, gaussian_log_prob
+from polymimic.learn.ppo import PPO, PPOConfig, RolloutBuffer, compute_gae
+
+
+def test_gae_hand_computed_with_truncation_and_termination():
+    g, lam = 0.9, 0.5
+    # one env, 3 steps: step 0 ordinary, step 1 truncated (bootstrap from its own final state),
+    # step 2 terminated (no bootstrap)
+    r = torch.tensor([[1.0], [2.0], [3.0]])
+    v = torch.tensor([[0.5], [0.4], [0.3]])
+    nv = torch.tensor([[0.4], [10.0], [99.0]])  # V(s_{t+1}) of the pre-reset next state
+    term = torch.tensor([[False], [False], [True]])
+    done = torch.tensor([[False], [True], [True]])
+    adv, ret = compute_gae(r, v, nv, term, done, g, lam)
+    d2 = 3.0 - 0.3  # terminated: no bootstrap
+    d1 = 2.0 + g * 10.0 - 0.4  # truncated: bootstraps, but does not chain into step 2
+    d0 = 1.0 + g * 0.4 - 0.5
+    a1 = d1
+    a0 = d0 + g * lam * a1
+    torch.testing.assert_close(adv[:, 0], torch.tensor([a0, a1, d2]))
+    torch.testing.assert_close(ret, adv + v)
+
+
+def test_gaussian_log_prob_matches_torch_distributions():
+    mean = torch.randn(5, 3)
+    std = torch.full((5, 3), 0.2)
+    x = torch.randn(5, 3)
+    ref = torch.distributions.Normal(mean, std).log_prob(x).sum(-1)
+    torch.testing.assert_close(gaussian_log_prob(mean, std, x), ref)
+
+
+def test_normalizer_running_stats_match_batch_stats():
+    norm = ObsNormalizer(3)
+    data = torch.randn(1000, 3) * torch.tensor([1.0, 5.0, 0.1]) + torch.tensor([2.0, -1.0, 0.0])
+    for chunk in data.split(137):
+        norm.update(chunk)
+    torch.testing.assert_close(norm.mean, data.mean(0), atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(norm.var, data.var(0, unbiased=False), atol=1e-4, rtol=1e-4)
+    assert norm(data).abs().max() <= 5.0
+
+
+def test_actor_has_fixed_std_and_small_initial_output():
+    actor = Actor(10, 4, hidden=(16,), action_std=0.05)
+    mean, std = actor.act(torch.randn(7, 10))
+    torch.testing.assert_close(std, torch.full((7, 4), 0.05))
+    assert mean.abs().max() < 0.1
+    assert "log_std" not in dict(actor.named_parameters())  # not learned
+
+
+def test_ppo_update_improves_a_bandit():
+    torch.manual_seed(0)
+    # reward = -(a - 0.5)^2 per action dim: the mean should move towards 0.5
+    actor = Actor(2, 1, hidden=(16,), action_std=0.3)
+    critic = Critic(2, hidden=(16,))
+    ppo = PPO(actor, critic, PPOConfig(horizon=8, epochs=4, minibatches=2, actor_lr=1e-2,
+                                       critic_lr=1e-2, gamma=0.0))  # fmt: skip
+    obs = torch.ones(64, 2)
+    for _ in range(30):
+        buf = RolloutBuffer(8, 64, 2, 1)
+        for _ in range(8):
+            with torch.no_grad():
+                mean, std = actor.act(obs)
+                a = mean + std * torch.randn_like(mean)
+                buf.add(obs, a, gaussian_log_prob(mean, std, a), -((a[:, 0] - 0.5) ** 2),
+                        ppo.value(obs), torch.zeros(64), torch.zeros(64, dtype=torch.bool),
+                        torch.ones(64, dtype=torch.bool))  # fmt: skip
+        ppo.update(buf)
+    final = actor.act(obs)[0].mean().item()
+    assert math.isclose(final, 0.5, abs_tol=0.15), final
