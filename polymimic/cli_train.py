@@ -5,6 +5,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from polymimic.errors import UserError
+
 
 def _check_clips(names) -> list[str]:
     from polymimic.dataset import resolve_clip
@@ -44,6 +46,93 @@ def _cmd_eval(args) -> None:
         print(f"wrote {', '.join(str(p) for p in paths)}")
 
 
+def _cmd_train_unified(args) -> None:
+    """train scratch / train finetune: PPO on all clips (stage 3 and its baseline)."""
+    from polymimic.dataset import PAPER_CLIPS
+    from polymimic.learn.config import make_config
+    from polymimic.learn.train import PPOTrainer
+
+    kind = args.train_command
+    run = Path(args.run or f"runs/{kind}")
+    if args.resume:
+        summary = PPOTrainer(None, run, resume=True).train()
+    else:
+        clips = tuple(_check_clips(args.clips or PAPER_CLIPS))
+        cfg = make_config(args.preset, args.set, clips=clips)
+        init = getattr(args, "init", None)
+        if kind == "finetune":
+            from polymimic.eval.evaluate import load_actor
+
+            _, student_cfg, _ = load_actor(init)  # validates the file first
+            cfg.policy = student_cfg.policy
+            cfg.env = student_cfg.env
+        summary = PPOTrainer(cfg, run, init_checkpoint=init, kind=kind).train()
+    print(json.dumps(summary, indent=2))
+
+
+def _parse_experts(items: list[str], clips: list[str], experts_dir: str) -> dict:
+    from polymimic.learn.pipeline import _expert_path
+
+    experts = {}
+    for item in items:
+        if "=" not in item:
+            raise UserError(f"--expert expects CLIP=CHECKPOINT, got '{item}'")
+        clip, path = item.split("=", 1)
+        experts[clip] = path
+    for clip in clips:
+        if clip not in experts:
+            found = _expert_path(Path(experts_dir), clip)
+            if found is None:
+                raise UserError(
+                    f"no expert for clip '{clip}': pass --expert {clip}=PATH or put one at "
+                    f"{experts_dir}/{clip}.pt"
+                )
+            experts[clip] = str(found)
+    return experts
+
+
+def _cmd_train_distill(args) -> None:
+    from polymimic.dataset import PAPER_CLIPS
+    from polymimic.learn.config import _merge, parse_override
+    from polymimic.learn.distill import DISTILL_PRESETS, DistillConfig, DistillTrainer
+
+    clips = _check_clips(args.clips or PAPER_CLIPS)
+    if args.preset not in DISTILL_PRESETS:
+        raise UserError(f"unknown preset '{args.preset}' (choose from {list(DISTILL_PRESETS)})")
+    cfg = _merge(DistillConfig(), DISTILL_PRESETS[args.preset], f"preset {args.preset}")
+    cfg.clips = tuple(clips)
+    cfg.experts = _parse_experts(args.expert, clips, args.experts_dir)
+    if args.dagger_ratio is not None:
+        cfg.dagger_ratio = args.dagger_ratio
+    for text in args.set:
+        cfg = _merge(cfg, parse_override(text), f"--set {text}")
+    summary = DistillTrainer(cfg, Path(args.run or "runs/distill")).train()
+    print(json.dumps(summary, indent=2))
+
+
+def _cmd_pipeline(args) -> None:
+    from polymimic.learn.pipeline import PAPER_RATIOS, run_pipeline
+
+    ratios = PAPER_RATIOS
+    if args.dagger_ratios:
+        try:
+            ratios = tuple(float(x) for x in args.dagger_ratios.split(","))
+        except ValueError:
+            raise UserError(
+                f"--dagger-ratios expects numbers like 0,0.25,0.75: {args.dagger_ratios}"
+            ) from None
+    result = run_pipeline(
+        preset=args.preset,
+        out_dir=args.out,
+        runs_dir=args.runs,
+        experts_dir=args.experts_dir,
+        dagger_ratios=ratios,
+        seeds=args.seeds,
+    )
+    print(Path(args.out, "table1.md").read_text())
+    print(f"wall time {result['wall_s']:.0f} s; wrote {', '.join(result['files'])}")
+
+
 def _cmd_plot(args) -> None:
     from polymimic.eval.plots import plot_runs
 
@@ -63,6 +152,39 @@ def add_commands(sub) -> None:
     te.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="override a config field, e.g. --set ppo.actor_lr=1e-4")  # fmt: skip
     te.set_defaults(func=_cmd_train_expert)
+
+    for kind, help_ in (
+        ("scratch", "stage 3 baseline: PPO on all clips from random weights"),
+        ("finetune", "stage 3: PPO on all clips from a distilled student"),
+    ):
+        tu = tsub.add_parser(kind, help=help_)
+        if kind == "finetune":
+            tu.add_argument("--init", required=True, help="student checkpoint (stage 2)")
+        tu.add_argument("--clips", nargs="*", help="default: the paper's six clips")
+        tu.add_argument("--preset", default="cpu")
+        tu.add_argument("--run")
+        tu.add_argument("--resume", action="store_true")
+        tu.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+        tu.set_defaults(func=_cmd_train_unified)
+
+    td = tsub.add_parser("distill", help="stage 2: BC warm-up then DAgger into one student")
+    td.add_argument("--clips", nargs="*", help="default: the paper's six clips")
+    td.add_argument("--expert", action="append", default=[], metavar="CLIP=CHECKPOINT")
+    td.add_argument("--experts-dir", default="models/experts")
+    td.add_argument("--dagger-ratio", type=float, help="share of student-driven envs, in [0, 1]")
+    td.add_argument("--preset", default="cpu", help="cpu | paper | smoke")
+    td.add_argument("--run")
+    td.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    td.set_defaults(func=_cmd_train_distill)
+
+    pl = sub.add_parser("pipeline", help="stages 1-3 and the baseline, then Table 1")
+    pl.add_argument("--preset", default="cpu", help="cpu | paper | smoke")
+    pl.add_argument("--seeds", type=int, default=1)
+    pl.add_argument("--dagger-ratios", help="comma-separated, e.g. 0,0.25,0.5,0.75,1")
+    pl.add_argument("--out", default="results")
+    pl.add_argument("--runs", default="runs/pipeline")
+    pl.add_argument("--experts-dir", default="models/experts")
+    pl.set_defaults(func=_cmd_pipeline)
 
     e = sub.add_parser("eval", help="evaluate a checkpoint: per-clip gt_err and success")
     e.add_argument("--checkpoint", required=True)

@@ -36,9 +36,9 @@ def quat_mul(a: Tensor, b: Tensor) -> Tensor:
 def quat_rotate(q: Tensor, v: Tensor) -> Tensor:
     """Rotate vectors v by unit quaternions q."""
     w = q[..., :1]
-    u = q[..., 1:]
-    t = 2.0 * torch.cross(u.expand_as(v), v, dim=-1)
-    return v + w * t + torch.cross(u.expand_as(v), t, dim=-1)
+    u, v = torch.broadcast_tensors(q[..., 1:], v)
+    t = 2.0 * torch.cross(u, v, dim=-1)
+    return v + w * t + torch.cross(u, t, dim=-1)
 
 
 def quat_rotate_inv(q: Tensor, v: Tensor) -> Tensor:
@@ -71,7 +71,7 @@ def matrix_to_quat(m: Tensor) -> Tensor:
         dim=-1,
     )
     best = cand.argmax(dim=-1, keepdim=True)
-    s = cand.gather(-1, best).clamp_min(1e-12).sqrt() * 2  # 4 * |largest component|
+    s = cand.gather(-1, best).clamp_min(1e-12).sqrt()[..., 0] * 2  # 4 * |largest component|
     w_ = torch.stack(
         [s / 4, (m[..., 2, 1] - m[..., 1, 2]) / s, (m[..., 0, 2] - m[..., 2, 0]) / s,
          (m[..., 1, 0] - m[..., 0, 1]) / s], -1)  # fmt: skip
@@ -84,7 +84,6 @@ def matrix_to_quat(m: Tensor) -> Tensor:
     z_ = torch.stack(
         [(m[..., 1, 0] - m[..., 0, 1]) / s, (m[..., 0, 2] + m[..., 2, 0]) / s,
          (m[..., 1, 2] + m[..., 2, 1]) / s, s / 4], -1)  # fmt: skip
-    s = s[..., 0]
     allq = torch.stack([w_, x_, y_, z_], dim=-2)
     q = allq.gather(-2, best[..., None].expand(*best.shape[:-1], 1, 4)).squeeze(-2)
     q = torch.where(q[..., :1] < 0, -q, q)

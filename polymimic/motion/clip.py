@@ -208,7 +208,7 @@ def forward_kinematics(model: mujoco.MjModel, qpos: np.ndarray, qvel: np.ndarray
         pos[t] = data.xpos[1 : nb + 1]
         quat[t] = data.xquat[1 : nb + 1]
         for b in range(nb):
-            mujoco.mj_objectVelocity(model, data, mujoco.mjtObj.mjOBJ_BODY, b + 1, res, 0)
+            mujoco.mj_objectVelocity(model, data, mujoco.mjtObj.mjOBJ_XBODY, b + 1, res, 0)
             ang[t, b], lin[t, b] = res[:3], res[3:]
         lowest[t] = humanoid.geom_lowest_z(model, data.geom_xpos, data.geom_xmat, geom_ids)
     return pos, quat, lin, ang, lowest

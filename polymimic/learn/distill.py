@@ -1,0 +1,300 @@
+"""Stage 2: distil per-clip experts into one student by behaviour cloning and DAgger.
+
+Each iteration rolls out ``num_envs`` environments over all clips for ``horizon`` steps. During
+the BC warm-up every environment is driven by its clip's expert; afterwards a share
+``dagger_ratio`` of the environments is driven by the student and relabelled by the matching
+expert, and the rest stays expert-driven. Every visited observation is labelled with the
+expert's mean action and added to a bounded dataset (DAgger's aggregation); the student is
+trained on it by the negative log-likelihood of the expert action under its Gaussian.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+from tqdm import tqdm
+
+from polymimic.errors import UserError
+from polymimic.learn.checkpoint import load_checkpoint, save_checkpoint
+from polymimic.learn.config import PolicyConfig, TrainConfig, config_to_dict
+from polymimic.learn.networks import Actor, gaussian_log_prob
+from polymimic.learn.train import MetricsLog, build_actor, make_env
+from polymimic.motion.clip import atomic_write
+
+
+class ExpertBank:
+    """Clip -> expert actor (each with its own normaliser); labels mixed batches per expert."""
+
+    def __init__(self, experts: dict[str, Actor], obs_layout: dict):
+        self.clip_names = list(experts)
+        self.experts = [experts[c] for c in self.clip_names]
+        self.obs_layout = obs_layout
+        for e in self.experts:
+            e.eval()
+
+    @classmethod
+    def from_checkpoints(cls, paths: dict[str, str | Path]) -> ExpertBank:
+        experts, layout, first = {}, None, None
+        for clip, path in paths.items():
+            if path is None or not Path(path).is_file():
+                raise UserError(f"no expert checkpoint for clip '{clip}' (looked for {path})")
+            data = load_checkpoint(path)
+            if clip not in data.get("clips", []):
+                raise UserError(f"{path}: expert was trained on {data.get('clips')}, not '{clip}'")
+            if layout is None:
+                layout, first = data["obs_layout"], path
+            elif data["obs_layout"] != layout:
+                raise UserError(f"experts have incompatible observation layouts: {first} vs {path}")
+            from polymimic.learn.config import config_from_dict
+
+            cfg = config_from_dict(data["config"])
+            actor = build_actor(cfg, int(layout["obs_dim"]), int(layout["act_dim"]))
+            actor.load_state_dict(data["actor"])
+            experts[clip] = actor
+        return cls(experts, layout)
+
+    @torch.no_grad()
+    def label(self, obs: torch.Tensor, clip_ids: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Mean action and std of the matching expert for each row (clip_ids index clip_names)."""
+        mean = torch.empty(obs.shape[0], self.experts[0].act_dim)
+        std = torch.empty_like(mean)
+        for i, expert in enumerate(self.experts):
+            rows = (clip_ids == i).nonzero(as_tuple=True)[0]
+            if rows.numel():
+                m, s = expert.act(obs[rows])
+                mean[rows], std[rows] = m, s
+        return mean, std
+
+
+@dataclass
+class DistillConfig:
+    clips: tuple[str, ...] = ("walk",)
+    experts: dict = field(default_factory=dict)  # clip -> checkpoint path
+    num_envs: int = 512
+    horizon: int = 32
+    warmup_iterations: int = 100  # pure BC (all expert-driven)
+    max_iterations: int = 1000
+    dagger_ratio: float = 0.75  # share of student-driven (relabelled) envs after the warm-up
+    student_samples_actions: bool = True  # student-driven envs sample from its Gaussian
+    dataset_size: int = 1_000_000  # most recent labelled samples kept (aggregation)
+    epochs: int = 2  # passes over a slice of the dataset per iteration
+    batch_size: int = 4096
+    updates_per_iteration: int = 8
+    lr: float = 3e-4
+    max_grad_norm: float = 1.0
+    eval_every: int = 25
+    save_every: int = 25
+    max_minutes: float = 0.0
+    seed: int = 0
+    env: dict = field(default_factory=dict)
+    policy: PolicyConfig = field(default_factory=PolicyConfig)
+
+    def validate(self) -> None:
+        if not 0.0 <= self.dagger_ratio <= 1.0:
+            raise UserError(f"dagger_ratio must be in [0, 1], got {self.dagger_ratio}")
+        missing = [c for c in self.clips if c not in self.experts]
+        if missing:
+            raise UserError(f"no expert given for clip(s): {', '.join(missing)}")
+
+
+DISTILL_PRESETS: dict[str, dict] = {
+    "cpu": {
+        "num_envs": 512, "horizon": 16, "warmup_iterations": 100, "max_iterations": 1000,
+        "eval_every": 25, "env": {"action_mode": "residual", "num_future": 2},
+        "policy": {"actor_hidden": (512, 256), "critic_hidden": (512, 256), "action_std": 0.1},
+    },
+    "paper": {
+        "num_envs": 4096, "horizon": 32, "warmup_iterations": 1000, "max_iterations": 10000,
+        "eval_every": 100, "lr": 2e-5, "env": {"action_mode": "absolute", "num_future": 2},
+    },
+    "smoke": {
+        "num_envs": 8, "horizon": 4, "warmup_iterations": 1, "max_iterations": 2,
+        "eval_every": 1, "save_every": 1, "batch_size": 32, "updates_per_iteration": 1,
+        "dataset_size": 1024, "env": {"num_future": 1},
+        "policy": {"actor_hidden": (32,), "critic_hidden": (32,)},
+    },
+}  # fmt: skip
+
+
+class DistillTrainer:
+    def __init__(self, cfg: DistillConfig, run_dir: str | Path, show_progress: bool = True):
+        cfg.validate()
+        self.cfg = cfg
+        self.run_dir = Path(run_dir)
+        self.show_progress = show_progress
+        self.bank = ExpertBank.from_checkpoints({c: cfg.experts[c] for c in cfg.clips})
+        torch.manual_seed(cfg.seed)
+        self.train_cfg = self._as_train_config()
+        self.env = make_env(self.train_cfg, cfg.num_envs)
+        if self.env.obs_layout != self.bank.obs_layout:
+            raise UserError("expert observation layout differs from the distillation environment's")
+        self.student = build_actor(self.train_cfg, self.env.obs_dim, self.env.act_dim)
+        self.opt = torch.optim.Adam(self.student.net.parameters(), lr=cfg.lr)
+        d = cfg.dataset_size
+        self.data_obs = torch.zeros(d, self.env.obs_dim)
+        self.data_act = torch.zeros(d, self.env.act_dim)
+        self.data_n = 0
+        self.data_ptr = 0
+        self.iteration = 0
+        self.samples = 0
+        self.best: dict | None = None
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        text = json.dumps(config_to_dict(cfg), indent=2, default=str)
+        atomic_write(self.run_dir / "config.json", lambda t: Path(t).write_text(text))
+        self.metrics = MetricsLog(self.run_dir / "metrics.csv")
+
+    def _as_train_config(self) -> TrainConfig:
+        c = self.cfg
+        return TrainConfig(
+            clips=tuple(c.clips),
+            num_envs=c.num_envs,
+            env=dict(c.env),
+            policy=copy.deepcopy(c.policy),
+            seed=c.seed,
+        )
+
+    def _add(self, obs: torch.Tensor, act: torch.Tensor) -> None:
+        n = obs.shape[0]
+        d = self.data_obs.shape[0]
+        idx = (torch.arange(n) + self.data_ptr) % d
+        self.data_obs[idx] = obs
+        self.data_act[idx] = act
+        self.data_ptr = (self.data_ptr + n) % d
+        self.data_n = min(self.data_n + n, d)
+
+    def student_share(self) -> float:
+        return 0.0 if self.iteration < self.cfg.warmup_iterations else self.cfg.dagger_ratio
+
+    @torch.no_grad()
+    def collect(self, obs: torch.Tensor) -> tuple[torch.Tensor, dict]:
+        n = self.cfg.num_envs
+        n_student = int(round(self.student_share() * n))
+        student_env = torch.arange(n) < n_student
+        reward_sum = 0.0
+        for _ in range(self.cfg.horizon):
+            self.student.normalizer.update(obs)
+            label, expert_std = self.bank.label(obs, self.env.clip_ids)
+            self._add(obs, label)
+            expert_action = label + expert_std * torch.randn_like(label)
+            if n_student:
+                mean, std = self.student.act(obs)
+                if self.cfg.student_samples_actions:
+                    mean = mean + std * torch.randn_like(mean)
+                action = torch.where(student_env[:, None], mean, expert_action)
+            else:
+                action = expert_action
+            obs, reward, _, _, _ = self.env.step(action)
+            reward_sum += reward.mean().item()
+        return obs, {"reward": reward_sum / self.cfg.horizon, "student_share": n_student / n}
+
+    def update(self) -> dict:
+        cfg = self.cfg
+        losses, mses = [], []
+        for _ in range(cfg.updates_per_iteration):
+            idx = torch.randint(0, self.data_n, (min(cfg.batch_size, self.data_n),))
+            mean, std = self.student.act(self.data_obs[idx])
+            target = self.data_act[idx]
+            nll = -gaussian_log_prob(mean, std, target).mean()
+            self.opt.zero_grad(set_to_none=True)
+            nll.backward()
+            torch.nn.utils.clip_grad_norm_(self.student.net.parameters(), cfg.max_grad_norm)
+            self.opt.step()
+            losses.append(nll.item())
+            mses.append((mean - target).pow(2).mean().item())
+        return {"nll": sum(losses) / len(losses), "action_mse": sum(mses) / len(mses)}
+
+    def evaluate(self) -> dict:
+        from polymimic.eval.evaluate import evaluate_actor
+
+        return evaluate_actor(self.student, self.train_cfg, clips=list(self.cfg.clips))
+
+    def save(self, name: str) -> Path:
+        payload = {
+            "kind": "student",
+            "config": config_to_dict(self.train_cfg),
+            "distill_config": json.dumps(config_to_dict(self.cfg), default=str),
+            "clips": list(self.cfg.clips),
+            "obs_layout": self.env.obs_layout,
+            "sim": self.env.sim_info,
+            "actor": self.student.state_dict(),
+            "iteration": self.iteration,
+            "samples": self.samples,
+            "best": json.dumps(self.best) if self.best else "",
+        }
+        return save_checkpoint(self.run_dir / "checkpoints" / name, payload)
+
+    def train(self) -> dict:
+        cfg = self.cfg
+        obs = self.env.reset()
+        t0 = time.perf_counter()
+        last_eval: dict = {}
+        bar = tqdm(
+            total=cfg.max_iterations,
+            desc=f"distill r={cfg.dagger_ratio:g}",
+            disable=not self.show_progress,
+            dynamic_ncols=True,
+        )
+        stop = "max_iterations"
+        while self.iteration < cfg.max_iterations:
+            it0 = time.perf_counter()
+            obs, roll = self.collect(obs)
+            stats = self.update()
+            self.iteration += 1
+            self.samples += cfg.num_envs * cfg.horizon
+            wall = time.perf_counter() - t0
+            row = {
+                "iteration": self.iteration,
+                "samples": self.samples,
+                "wall_s": round(wall, 2),
+                "samples_per_s": round(cfg.num_envs * cfg.horizon / (time.perf_counter() - it0), 1),
+                **roll,
+                **stats,
+            }
+            if self.iteration % cfg.eval_every == 0 or self.iteration == cfg.max_iterations:
+                ev = self.evaluate()
+                last_eval = ev
+                row.update(eval_success=ev["success"], eval_gt_err=round(ev["gt_err"], 5))
+                better = self.best is None or (ev["success"], -ev["gt_err"]) > (
+                    self.best["success"],
+                    -self.best["gt_err"],
+                )
+                if better:
+                    self.best = {
+                        "iteration": self.iteration,
+                        "success": ev["success"],
+                        "gt_err": ev["gt_err"],
+                    }
+                    self.save("best.pt")
+                    atomic_write(
+                        self.run_dir / "eval_best.json",
+                        lambda t, ev=ev: Path(t).write_text(json.dumps(ev, indent=2)),
+                    )
+            self.metrics.write(row)
+            if self.iteration % cfg.save_every == 0:
+                self.save("last.pt")
+            bar.update(1)
+            bar.set_postfix(
+                nll=f"{stats['nll']:.2f}", succ=f"{last_eval.get('success', math.nan):.2f}"
+            )
+            if cfg.max_minutes and wall > cfg.max_minutes * 60:
+                stop = "max_minutes"
+                break
+        bar.close()
+        self.save("last.pt")
+        summary = {
+            "stop_reason": stop,
+            "iteration": self.iteration,
+            "samples": self.samples,
+            "best": self.best,
+        }
+        atomic_write(
+            self.run_dir / "summary.json",
+            lambda t: Path(t).write_text(json.dumps(summary, indent=2)),
+        )
+        return summary

@@ -1,0 +1,250 @@
+"""The paper's whole chain from one command, and its Table 1.
+
+stage 1 experts (reused where a checkpoint exists) -> stage 2 distillation variants (one per
+DAgger ratio) -> stage 3 PPO fine-tune of each -> the direct-PPO baseline; every policy is
+evaluated by the shared evaluator and the results are written as ``table1.md`` / ``table1.csv``
+with per-clip breakdowns, plus success-vs-epoch plots. ``seeds > 1`` repeats every training and
+reports mean and standard deviation.
+"""
+
+from __future__ import annotations
+
+import copy
+import csv
+import json
+import statistics
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from polymimic.dataset import PAPER_CLIPS
+from polymimic.errors import UserError
+from polymimic.learn.config import make_config
+from polymimic.learn.distill import DISTILL_PRESETS, DistillConfig, DistillTrainer
+from polymimic.learn.train import PPOTrainer
+from polymimic.motion.clip import atomic_write
+
+PAPER_RATIOS = (0.0, 0.25, 0.75)  # BC only; 75% BC + 25% DAgger; 25% BC + 75% DAgger
+
+
+def variant_name(ratio: float) -> str:
+    if ratio == 0.0:
+        return "BC w/o DAgger"
+    return f"BC {round(100 * (1 - ratio))}%, DAgger {round(100 * ratio)}%"
+
+
+@dataclass
+class PipelinePreset:
+    clips: tuple[str, ...]
+    expert_preset: str
+    expert_overrides: list[str] = field(default_factory=list)
+    distill: dict = field(default_factory=dict)  # DistillConfig fields
+    ppo_preset: str = "cpu"
+    ppo_overrides: list[str] = field(default_factory=list)  # finetune and scratch
+    finetune_overrides: list[str] = field(default_factory=list)
+
+
+PIPELINE_PRESETS: dict[str, PipelinePreset] = {
+    "smoke": PipelinePreset(
+        clips=("walk", "swing"),
+        expert_preset="tiny",
+        distill=DISTILL_PRESETS["smoke"],
+        ppo_preset="tiny",
+    ),
+    "cpu": PipelinePreset(
+        clips=PAPER_CLIPS,
+        expert_preset="cpu",
+        distill={**DISTILL_PRESETS["cpu"], "max_minutes": 30.0},
+        ppo_preset="cpu",
+        ppo_overrides=["max_minutes=30.0", "max_samples=0", "stop_on_success=False"],
+        finetune_overrides=["ppo.actor_lr=1e-4"],
+    ),
+    "paper": PipelinePreset(
+        clips=PAPER_CLIPS,
+        expert_preset="paper",
+        distill=DISTILL_PRESETS["paper"],
+        ppo_preset="paper",
+    ),
+}
+
+
+def _expert_path(experts_dir: Path, clip: str) -> Path | None:
+    for p in (experts_dir / f"{clip}.pt", experts_dir / clip / "checkpoints" / "best.pt"):
+        if p.is_file():
+            return p
+    return None
+
+
+def _eval_row(results: dict) -> dict:
+    return {
+        "success": results["success"],
+        "gt_err": results["gt_err"],
+        "clips": {k: (v["success"], v["gt_err"]) for k, v in results["clips"].items()},
+    }
+
+
+def run_pipeline(
+    preset: str = "cpu",
+    out_dir: str | Path = "results",
+    runs_dir: str | Path = "runs/pipeline",
+    experts_dir: str | Path = "models/experts",
+    dagger_ratios: tuple[float, ...] = PAPER_RATIOS,
+    seeds: int = 1,
+    show_progress: bool = True,
+) -> dict:
+    from polymimic.eval.evaluate import evaluate_checkpoint
+
+    if preset not in PIPELINE_PRESETS:
+        raise UserError(
+            f"unknown pipeline preset '{preset}' (choose from {list(PIPELINE_PRESETS)})"
+        )
+    for r in dagger_ratios:
+        if not 0.0 <= r <= 1.0:
+            raise UserError(f"DAgger ratio must be in [0, 1], got {r}")
+    if seeds < 1:
+        raise UserError(f"--seeds must be >= 1, got {seeds}")
+    pp = PIPELINE_PRESETS[preset]
+    out_dir, runs_dir, experts_dir = Path(out_dir), Path(runs_dir), Path(experts_dir)
+    t_start = time.perf_counter()
+    rows: dict[str, list[dict]] = {}
+    curves: dict[str, dict[str, Path]] = {}
+
+    # Stage 1: experts (reuse any that exist)
+    expert_paths: dict[str, Path] = {}
+    for clip in pp.clips:
+        path = _expert_path(experts_dir, clip) or _expert_path(runs_dir / "experts", clip)
+        if path is None:
+            cfg = make_config(pp.expert_preset, pp.expert_overrides, clips=(clip,))
+            run = runs_dir / "experts" / clip
+            PPOTrainer(cfg, run, kind="expert", show_progress=show_progress).train()
+            path = run / "checkpoints" / "best.pt"
+        expert_paths[clip] = path
+        rows.setdefault(f"Stage 1: Expert {clip}", []).append(
+            _eval_row(evaluate_checkpoint(path, clips=[clip]))
+        )
+
+    for seed in range(seeds):
+        tag = f"seed{seed}"
+        # Stage 2: distillation variants
+        students: dict[float, Path] = {}
+        student_policy = DistillConfig().policy
+        for ratio in dagger_ratios:
+            dcfg = DistillConfig(
+                clips=tuple(pp.clips), experts=dict(expert_paths), dagger_ratio=ratio, seed=seed
+            )
+            for k, v in copy.deepcopy(pp.distill).items():
+                if k == "policy":
+                    for pk, pv in v.items():
+                        setattr(dcfg.policy, pk, pv)
+                else:
+                    setattr(dcfg, k, v)
+            student_policy = dcfg.policy
+            run = runs_dir / tag / f"distill_r{ratio:g}"
+            DistillTrainer(dcfg, run, show_progress=show_progress).train()
+            students[ratio] = run / "checkpoints" / "best.pt"
+            rows.setdefault(f"Stage 2: {variant_name(ratio)}", []).append(
+                _eval_row(evaluate_checkpoint(students[ratio]))
+            )
+            curves.setdefault("stage2", {})[f"{variant_name(ratio)} ({tag})"] = run
+        # Stage 3: fine-tune each student, and the scratch baseline
+        for ratio, student in students.items():
+            overrides = [*pp.ppo_overrides, *pp.finetune_overrides, f"seed={seed}"]
+            cfg = make_config(pp.ppo_preset, overrides, clips=tuple(pp.clips))
+            cfg.env = dict(pp.distill.get("env", cfg.env))
+            cfg.policy = copy.deepcopy(student_policy)  # the student's architecture
+            run = runs_dir / tag / f"finetune_r{ratio:g}"
+            PPOTrainer(
+                cfg, run, init_checkpoint=student, kind="finetune", show_progress=show_progress
+            ).train()
+            rows.setdefault(f"Stage 3: {variant_name(ratio)} + PPO", []).append(
+                _eval_row(evaluate_checkpoint(run / "checkpoints" / "best.pt"))
+            )
+            curves.setdefault("stage3", {})[f"{variant_name(ratio)} + PPO ({tag})"] = run
+        cfg = make_config(pp.ppo_preset, [*pp.ppo_overrides, f"seed={seed}"], clips=tuple(pp.clips))
+        cfg.env = dict(pp.distill.get("env", cfg.env))
+        cfg.policy = copy.deepcopy(student_policy)
+        run = runs_dir / tag / "scratch"
+        PPOTrainer(cfg, run, kind="scratch", show_progress=show_progress).train()
+        rows.setdefault("Baseline: Direct PPO w/o BC", []).append(
+            _eval_row(evaluate_checkpoint(run / "checkpoints" / "best.pt"))
+        )
+        curves.setdefault("stage3", {})[f"Direct PPO ({tag})"] = run
+
+    wall = time.perf_counter() - t_start
+    info = {
+        "preset": preset,
+        "clips": list(pp.clips),
+        "seeds": seeds,
+        "dagger_ratios": list(dagger_ratios),
+        "wall_s": round(wall, 1),
+    }
+    paths = write_table(rows, out_dir, info)
+    paths += write_plots(curves, out_dir)
+    return {"rows": rows, "files": [str(p) for p in paths], **info}
+
+
+def _mean_std(values: list[float]) -> str:
+    if len(values) == 1:
+        return f"{values[0]:.4f}"
+    return f"{statistics.mean(values):.4f} ± {statistics.stdev(values):.4f}"
+
+
+def write_table(rows: dict[str, list[dict]], out_dir: Path, info: dict) -> list[Path]:
+    clips = info["clips"]
+    md = [
+        "# Table 1: tracking success rate and eval gt_err",
+        "",
+        f"preset `{info['preset']}`, clips {', '.join(clips)}, seeds {info['seeds']}, "
+        f"wall time {info['wall_s']:.0f} s. Each cell: success (gt_err m); mean ± std over seeds.",
+        "",
+        "| Experiment | Tracking success rate (↑) | Eval gt_err (↓) | " + " | ".join(clips) + " |",
+        "|---|---|---|" + "---|" * len(clips),
+    ]
+    csv_rows = []
+    for name, runs in rows.items():
+        succ = _mean_std([r["success"] for r in runs])
+        gt = _mean_std([r["gt_err"] for r in runs])
+        cells = []
+        for c in clips:
+            vals = [r["clips"][c] for r in runs if c in r["clips"]]
+            if not vals:
+                cells.append("")
+                continue
+            s = sum(v[0] for v in vals) / len(vals)
+            g = sum(v[1] for v in vals) / len(vals)
+            cells.append(f"{s:.2f} ({g:.3f})")
+        md.append(f"| {name} | {succ} | {gt} | " + " | ".join(cells) + " |")
+        for i, r in enumerate(runs):
+            row = {"experiment": name, "seed": i, "success": r["success"], "gt_err": r["gt_err"]}
+            for c in clips:
+                if c in r["clips"]:
+                    row[f"{c}_success"] = int(r["clips"][c][0])
+                    row[f"{c}_gt_err"] = round(r["clips"][c][1], 6)
+            csv_rows.append(row)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    md_path, csv_path = out_dir / "table1.md", out_dir / "table1.csv"
+    atomic_write(md_path, lambda t: Path(t).write_text("\n".join(md) + "\n"))
+    header = ["experiment", "seed", "success", "gt_err"]
+    for c in clips:
+        header += [f"{c}_success", f"{c}_gt_err"]
+
+    def write_csv(t):
+        with open(t, "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=header)
+            w.writeheader()
+            w.writerows(csv_rows)
+
+    atomic_write(csv_path, write_csv)
+    json_path = out_dir / "table1.json"
+    atomic_write(json_path, lambda t: Path(t).write_text(json.dumps({"info": info, "rows": rows})))
+    return [md_path, csv_path, json_path]
+
+
+def write_plots(curves: dict[str, dict[str, Path]], out_dir: Path) -> list[Path]:
+    from polymimic.eval.plots import plot_success
+
+    paths = []
+    titles = {"stage2": "Stage 2: distillation", "stage3": "Stage 3: PPO fine-tune and baseline"}
+    for key, runs in curves.items():
+        paths.append(plot_success(runs, out_dir / f"success_{key}.png", titles.get(key, key)))
+    return paths

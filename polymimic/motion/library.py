@@ -1,0 +1,246 @@
+"""All clips packed into torch tensors for fast, batched reference-state queries.
+
+Frames of every clip are concatenated along one axis; ``starts[c]`` is the first frame of clip
+``c`` and ``num_frames[c]`` its length. A query ``(clip_id, time)`` clamps the time to
+``[0, duration]`` and blends the two neighbouring frames: lerp for positions, velocities and
+hinge angles, shortest-path slerp for quaternions (the root quaternion inside ``qpos`` too).
+Foot contacts come from the nearest frame. Everything is batched; there is no Python loop over
+queries.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, fields
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from polymimic import humanoid
+from polymimic.errors import UserError
+from polymimic.motion.clip import Clip, load_clip
+
+Tensor = torch.Tensor
+
+_NB = humanoid.NUM_BODIES
+# Layout of the packed per-frame float vector (lerped; the root quaternion slot of qpos is
+# then overwritten by its slerp, so qpos comes out as one contiguous block with no copy).
+_QPOS = slice(0, humanoid.NQ)
+_QVEL = slice(_QPOS.stop, _QPOS.stop + humanoid.NV)
+_BODY_POS = slice(_QVEL.stop, _QVEL.stop + 3 * _NB)
+_BODY_LIN = slice(_BODY_POS.stop, _BODY_POS.stop + 3 * _NB)
+_BODY_ANG = slice(_BODY_LIN.stop, _BODY_LIN.stop + 3 * _NB)
+_VEC_DIM = _BODY_ANG.stop
+# Packed quaternions per frame: 0 = root (qpos[3:7]), 1..24 = body_quat (all slerped).
+_NQUAT = 1 + _NB
+
+
+@dataclass
+class MotionState:
+    """Reference state; every field has the query's leading shape (e.g. [N] or [N, K]).
+
+    Fields are views into shared per-query buffers (``root_pos`` is ``qpos[..., :3]``, and so
+    on): clone a field before changing it in place.
+    """
+
+    root_pos: Tensor  # (..., 3) world
+    root_quat: Tensor  # (..., 4) wxyz
+    qpos: Tensor  # (..., 76)
+    qvel: Tensor  # (..., 75); root angular velocity in the root frame, as MuJoCo
+    dof_pos: Tensor  # (..., 69)
+    dof_vel: Tensor  # (..., 69)
+    body_pos: Tensor  # (..., 24, 3) world
+    body_quat: Tensor  # (..., 24, 4) world, wxyz
+    body_lin_vel: Tensor  # (..., 24, 3) world
+    body_ang_vel: Tensor  # (..., 24, 3) world
+    foot_contacts: Tensor  # (..., 4) bool, nearest frame (humanoid.FOOT_BODIES order)
+
+    def reshape(self, *shape: int) -> MotionState:
+        """The same state with new leading dimensions (trailing per-field ones are kept)."""
+        out = {}
+        for f in fields(self):
+            v = getattr(self, f.name)
+            trailing = v.shape[v.dim() - _TRAILING_DIMS[f.name] :]
+            out[f.name] = v.reshape(*shape, *trailing)
+        return MotionState(**out)
+
+
+_TRAILING_DIMS = {
+    "root_pos": 1, "root_quat": 1, "qpos": 1, "qvel": 1, "dof_pos": 1, "dof_vel": 1,
+    "body_pos": 2, "body_quat": 2, "body_lin_vel": 2, "body_ang_vel": 2, "foot_contacts": 1,
+}  # fmt: skip
+
+
+def _align_signs(q: np.ndarray) -> np.ndarray:
+    """Flip quaternions (T, ..., 4) along time so neighbours share a hemisphere."""
+    q = np.array(q, dtype=np.float64)
+    dots = np.sum(q[1:] * q[:-1], axis=-1)
+    flips = np.concatenate([np.zeros((1, *dots.shape[1:])), np.cumsum(dots < 0, axis=0)])
+    return np.where((flips % 2 == 1)[..., None], -q, q)
+
+
+class MotionLibrary:
+    """Every clip as concatenated torch tensors on one device.
+
+    Attributes: ``num_clips``, ``clip_names``, ``fps`` [C], ``num_frames`` [C] (long),
+    ``starts`` [C] (long, first frame in the packed tensors), ``durations`` [C] = (T - 1) / fps,
+    ``weights`` [C] (sampling weights, normalised), ``total_frames``.
+    """
+
+    def __init__(
+        self,
+        clips: Sequence[Clip],
+        device: str | torch.device = "cpu",
+        dtype: torch.dtype = torch.float32,
+        weights: Sequence[float] | None = None,
+    ):
+        clips = list(clips)
+        if not clips:
+            raise UserError("a motion library needs at least one clip")
+        self.device = torch.device(device)
+        self.dtype = dtype
+        self.clips_meta = [dict(c.meta) for c in clips]
+        self.clip_names = [c.name for c in clips]
+        self.num_clips = len(clips)
+        lengths = np.array([c.num_frames for c in clips], dtype=np.int64)
+        if np.any(lengths < 2):
+            bad = self.clip_names[int(np.argmin(lengths))]
+            raise UserError(f"clip '{bad}' has fewer than 2 frames")
+        starts = np.concatenate([[0], np.cumsum(lengths)[:-1]])
+        fps = np.array([c.fps for c in clips], dtype=np.float64)
+        self.total_frames = int(lengths.sum())
+
+        vec = np.zeros((self.total_frames, _VEC_DIM))
+        quat = np.zeros((self.total_frames, _NQUAT, 4))
+        contacts = np.zeros((self.total_frames, len(humanoid.FOOT_BODIES)), dtype=bool)
+        for c, s, n in zip(clips, starts, lengths, strict=True):
+            f = slice(int(s), int(s + n))
+            vec[f, _QPOS] = c.qpos
+            vec[f, _QVEL] = c.qvel
+            vec[f, _BODY_POS] = c.body_pos.reshape(n, -1)
+            vec[f, _BODY_LIN] = c.body_lin_vel.reshape(n, -1)
+            vec[f, _BODY_ANG] = c.body_ang_vel.reshape(n, -1)
+            q = np.concatenate([c.qpos[:, None, 3:7], c.body_quat], axis=1)
+            q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+            quat[f] = _align_signs(q)  # so slerp between neighbours is the shortest path
+            contacts[f] = c.foot_contacts
+        # Per frame pair (f, f + 1) and quaternion: the slerp angle theta / pi, so a query only
+        # evaluates sin((1 - w) theta) / sin(theta) = (1 - w) sinc((1 - w) phi) / sinc(phi).
+        dots = np.clip(np.sum(quat[:-1] * quat[1:], axis=-1), -1.0, 1.0)
+        phi = np.zeros((self.total_frames, _NQUAT))
+        phi[:-1] = np.arccos(dots) / np.pi
+        phi[starts + lengths - 1] = 0.0  # never blended across clips
+        self._phi = torch.as_tensor(phi, dtype=dtype, device=self.device)
+        self._inv_sinc = torch.as_tensor(1.0 / np.sinc(phi), dtype=dtype, device=self.device)
+        self._vec = torch.as_tensor(vec, dtype=dtype, device=self.device)
+        self._quat = torch.as_tensor(quat, dtype=dtype, device=self.device)
+        self._contacts = torch.as_tensor(contacts, device=self.device)
+
+        self.starts = torch.as_tensor(starts, device=self.device)
+        self.num_frames = torch.as_tensor(lengths, device=self.device)
+        self.fps = torch.as_tensor(fps, dtype=dtype, device=self.device)
+        self.durations = torch.as_tensor((lengths - 1) / fps, dtype=dtype, device=self.device)
+        self._fps64 = torch.as_tensor(fps, dtype=torch.float64, device=self.device)
+        self._dur64 = torch.as_tensor((lengths - 1) / fps, dtype=torch.float64, device=self.device)
+        self._last_pair = self.num_frames - 2
+        if weights is None:
+            w = np.ones(self.num_clips)
+        else:
+            w = np.asarray(weights, dtype=np.float64)
+            if w.shape != (self.num_clips,) or not np.all(np.isfinite(w)) or np.any(w < 0):
+                raise UserError(f"need {self.num_clips} finite weights >= 0, got {weights}")
+            if w.sum() <= 0:
+                raise UserError("clip weights sum to zero")
+        self.weights = torch.as_tensor(w / w.sum(), dtype=torch.float64, device=self.device)
+
+    # ----------------------------------------------------------------------------------------
+    @classmethod
+    def from_files(cls, paths: Sequence[str | Path], **kwargs) -> MotionLibrary:
+        return cls([load_clip(p) for p in paths], **kwargs)
+
+    @classmethod
+    def from_names(cls, names: Sequence[str], **kwargs) -> MotionLibrary:
+        """Clip names from the dataset spec (or clip file paths), see dataset.resolve_clip."""
+        from polymimic.dataset import resolve_clip
+
+        return cls.from_files([resolve_clip(n) for n in names], **kwargs)
+
+    def clip_index(self, name: str) -> int:
+        try:
+            return self.clip_names.index(name)
+        except ValueError:
+            raise UserError(f"clip '{name}' is not in this motion library") from None
+
+    # ----------------------------------------------------------------------------------------
+    def state(self, clip_ids: Tensor, times: Tensor) -> MotionState:
+        """Reference state of clip ``clip_ids[i]`` at ``times[i]`` s; any equal leading shape."""
+        ids = torch.as_tensor(clip_ids, device=self.device).long()
+        t = torch.as_tensor(times, device=self.device, dtype=torch.float64)
+        shape = torch.broadcast_shapes(ids.shape, t.shape)
+        ids = ids.expand(shape).reshape(-1)
+        t = t.expand(shape).reshape(-1)
+
+        # index math in float64 so frame times land on their frames in long clips too
+        t = torch.minimum(t.clamp_min(0.0), self._dur64[ids])
+        u = t * self._fps64[ids]
+        i0 = torch.minimum(u.floor().long(), self._last_pair[ids])
+        w = (u - i0).clamp_(0.0, 1.0).to(self.dtype)
+        f0 = self.starts[ids] + i0
+        near = self.starts[ids] + torch.minimum(u.round().long(), self.num_frames[ids] - 1)
+
+        f1 = f0 + 1
+        vec = self._vec[f0].lerp_(self._vec[f1], w[:, None])
+        # slerp; neighbours were sign-aligned at load, so this is the shortest path
+        phi, k, w = self._phi[f0], self._inv_sinc[f0], w[:, None]
+        w1 = torch.sinc(w * phi).mul_(k).mul_(w)
+        w0 = torch.sinc((1 - w) * phi).mul_(k).mul_(1 - w)
+        quat = self._quat[f0].mul_(w0[..., None]).addcmul_(self._quat[f1], w1[..., None])
+        vec[:, 3:7] = quat[:, 0]
+        qpos, qvel = vec[:, _QPOS], vec[:, _QVEL]
+        n = len(ids)
+        out = MotionState(
+            root_pos=qpos[:, :3],
+            root_quat=qpos[:, 3:7],
+            qpos=qpos,
+            qvel=qvel,
+            dof_pos=qpos[:, 7:],
+            dof_vel=qvel[:, 6:],
+            body_pos=vec[:, _BODY_POS].reshape(n, _NB, 3),
+            body_quat=quat[:, 1:],
+            body_lin_vel=vec[:, _BODY_LIN].reshape(n, _NB, 3),
+            body_ang_vel=vec[:, _BODY_ANG].reshape(n, _NB, 3),
+            foot_contacts=self._contacts[near],
+        )
+        return out.reshape(*shape)
+
+    def future_states(
+        self, clip_ids: Tensor, times: Tensor, num_steps: int, dt: float
+    ) -> MotionState:
+        """States at ``times + k * dt`` for k = 1..num_steps, leading shape [N, num_steps]."""
+        if num_steps < 1:
+            raise ValueError(f"num_steps must be >= 1, got {num_steps}")
+        ids = torch.as_tensor(clip_ids, device=self.device).long()
+        t = torch.as_tensor(times, device=self.device, dtype=torch.float64)
+        k = torch.arange(1, num_steps + 1, device=self.device, dtype=torch.float64)
+        future = t[..., None] + float(dt) * k
+        return self.state(ids[..., None].expand(future.shape), future)
+
+    def sample(
+        self, n: int, generator: torch.Generator | None = None, start_prob: float = 0.0
+    ) -> tuple[Tensor, Tensor]:
+        """n random (clip_ids, times): clips by ``weights``, times uniform in [0, duration).
+
+        A share ``start_prob`` of the samples (each independently) start at t = 0.
+        """
+        if not 0.0 <= start_prob <= 1.0:
+            raise ValueError(f"start_prob must be in [0, 1], got {start_prob}")
+        dev = generator.device if generator is not None else self.device
+        weights = self.weights.to(dev)
+        ids = torch.multinomial(weights, n, replacement=True, generator=generator)
+        u = torch.rand(n, generator=generator, device=dev, dtype=torch.float64)
+        at_start = torch.rand(n, generator=generator, device=dev) < start_prob
+        ids = ids.to(self.device)
+        times = u.to(self.device) * self._dur64[ids]
+        times = torch.where(at_start.to(self.device), torch.zeros_like(times), times)
+        return ids, times.to(self.dtype)
