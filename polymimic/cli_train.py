@@ -22,7 +22,7 @@ def _cmd_train_expert(args) -> None:
 
     run = Path(args.run or f"runs/expert_{args.clip}")
     if args.resume:
-        trainer = PPOTrainer(None, run, resume=True)
+        trainer = PPOTrainer(None, run, resume=True, overrides=args.set)
     else:
         cfg = make_config(args.preset, args.set, clips=tuple(_check_clips([args.clip])))
         if args.seed is not None:
@@ -55,7 +55,7 @@ def _cmd_train_unified(args) -> None:
     kind = args.train_command
     run = Path(args.run or f"runs/{kind}")
     if args.resume:
-        summary = PPOTrainer(None, run, resume=True).train()
+        summary = PPOTrainer(None, run, resume=True, overrides=args.set).train()
     else:
         clips = tuple(_check_clips(args.clips or PAPER_CLIPS))
         cfg = make_config(args.preset, args.set, clips=clips)

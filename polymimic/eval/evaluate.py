@@ -14,7 +14,8 @@ from pathlib import Path
 
 import torch
 
-from polymimic.eval.metrics import FAILURE_THRESHOLD
+from polymimic import humanoid
+from polymimic.eval.metrics import FAIL_THRESHOLD
 from polymimic.motion.clip import atomic_write
 
 
@@ -28,7 +29,7 @@ def evaluate_actor(actor, cfg, clips: list[str] | None = None) -> dict:
         cfg.clips = tuple(clips)
     env = make_env(cfg, num_envs=len(cfg.clips), eval_mode=True)
     durations = env.library.durations
-    steps = torch.floor(durations / env.control_dt + 1e-6).long()
+    steps = torch.floor(durations / env.dt + 1e-6).long()
     obs = env.reset()
     n = len(cfg.clips)
     err_sum = torch.zeros(n, dtype=torch.float64)
@@ -41,7 +42,7 @@ def evaluate_actor(actor, cfg, clips: list[str] | None = None) -> dict:
         err_sum += torch.where(active, gt, 0.0)
         err_max = torch.where(active, torch.maximum(err_max, gt), err_max)
     gt_err = err_sum / steps.clamp_min(1)
-    failed = err_max > FAILURE_THRESHOLD
+    failed = err_max > FAIL_THRESHOLD
     per_clip = {
         name: {
             "gt_err": float(gt_err[i]),
@@ -60,30 +61,30 @@ def evaluate_actor(actor, cfg, clips: list[str] | None = None) -> dict:
 
 
 def load_actor(checkpoint: str | Path):
-    from polymimic.learn.checkpoint import load_checkpoint
+    """The actor of a checkpoint, after checking its layout against this code's environment."""
+    from polymimic.env.observations import obs_layout
+    from polymimic.env.tracking import TrackingEnvConfig
+    from polymimic.errors import UserError
+    from polymimic.learn.checkpoint import load_checkpoint, summarize_layout
     from polymimic.learn.config import config_from_dict
     from polymimic.learn.train import build_actor
 
     data = load_checkpoint(checkpoint)
     cfg = config_from_dict(data["config"])
-    layout = data["obs_layout"]
-    actor = build_actor(cfg, int(layout["obs_dim"]), int(layout["act_dim"]))
+    expected = obs_layout(TrackingEnvConfig.from_dict(cfg.env).num_future)
+    if data["obs_layout"] != expected:
+        raise UserError(
+            f"{checkpoint}: observation layout differs from this environment's "
+            f"(checkpoint {summarize_layout(data['obs_layout'])}, env {summarize_layout(expected)})"
+        )
+    actor = build_actor(cfg, int(expected["obs_dim"]), humanoid.NUM_DOF)
     actor.load_state_dict(data["actor"])
     actor.eval()
     return actor, cfg, data
 
 
 def evaluate_checkpoint(checkpoint: str | Path, clips: list[str] | None = None) -> dict:
-    from polymimic.errors import UserError
-    from polymimic.learn.train import make_env
-
     actor, cfg, data = load_actor(checkpoint)
-    probe = copy.deepcopy(cfg)
-    if clips:
-        probe.clips = tuple(clips)
-    env_layout = make_env(probe, num_envs=1, eval_mode=True).obs_layout
-    if env_layout != data["obs_layout"]:
-        raise UserError(f"{checkpoint}: observation layout differs from this environment's")
     results = evaluate_actor(actor, cfg, clips)
     results["checkpoint"] = str(checkpoint)
     results["kind"] = data.get("kind", "")

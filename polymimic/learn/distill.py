@@ -20,6 +20,7 @@ from pathlib import Path
 import torch
 from tqdm import tqdm
 
+from polymimic import humanoid
 from polymimic.errors import UserError
 from polymimic.learn.checkpoint import load_checkpoint, save_checkpoint
 from polymimic.learn.config import PolicyConfig, TrainConfig, config_to_dict
@@ -54,7 +55,7 @@ class ExpertBank:
             from polymimic.learn.config import config_from_dict
 
             cfg = config_from_dict(data["config"])
-            actor = build_actor(cfg, int(layout["obs_dim"]), int(layout["act_dim"]))
+            actor = build_actor(cfg, int(layout["obs_dim"]), humanoid.NUM_DOF)
             actor.load_state_dict(data["actor"])
             experts[clip] = actor
         return cls(experts, layout)

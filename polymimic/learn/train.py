@@ -18,7 +18,13 @@ from tqdm import tqdm
 
 from polymimic.errors import UserError
 from polymimic.learn.checkpoint import load_checkpoint, save_checkpoint
-from polymimic.learn.config import TrainConfig, config_from_dict, config_to_dict
+from polymimic.learn.config import (
+    TrainConfig,
+    _merge,
+    config_from_dict,
+    config_to_dict,
+    parse_override,
+)
 from polymimic.learn.networks import Actor, Critic, gaussian_log_prob
 from polymimic.learn.ppo import PPO, RolloutBuffer
 from polymimic.motion.clip import atomic_write
@@ -28,10 +34,7 @@ def make_env(cfg: TrainConfig, num_envs: int, eval_mode: bool = False):
     from polymimic.env.tracking import TrackingEnv, TrackingEnvConfig
     from polymimic.motion.library import MotionLibrary
 
-    try:
-        env_cfg = TrackingEnvConfig(**cfg.env)
-    except TypeError as e:
-        raise UserError(f"bad env config {cfg.env}: {e}") from None
+    env_cfg = TrackingEnvConfig.from_dict({"seed": cfg.seed, **cfg.env})
     library = MotionLibrary.from_names(list(cfg.clips))
     return TrackingEnv(library, num_envs=num_envs, config=env_cfg, eval_mode=eval_mode)
 
@@ -88,10 +91,10 @@ class PPOTrainer:
         init_checkpoint: str | Path | None = None,
         kind: str = "expert",
         show_progress: bool = True,
+        overrides: list[str] | None = None,
     ):
         self.run_dir = Path(run_dir)
         self.ckpt_dir = self.run_dir / "checkpoints"
-        self.kind = kind
         self.show_progress = show_progress
         last = self.ckpt_dir / "last.pt"
         state = None
@@ -100,11 +103,15 @@ class PPOTrainer:
                 raise UserError(f"{last}: nothing to resume (no checkpoint in {self.run_dir})")
             state = load_checkpoint(last)
             cfg = config_from_dict(state["config"])
+            kind = state.get("kind", kind)
+            for text in overrides or []:  # e.g. a longer max_iterations
+                cfg = _merge(cfg, parse_override(text), f"--set {text}")
         elif last.exists():
             raise UserError(
                 f"{self.run_dir}: run folder has a checkpoint; use --resume or a new --run"
             )
         self.cfg = cfg
+        self.kind = kind
         if cfg.threads:
             torch.set_num_threads(cfg.threads)
         torch.manual_seed(cfg.seed)
