@@ -1,0 +1,98 @@
+"""Stages 2-3 and the whole pipeline at smoke size."""
+
+import csv
+import json
+
+import pytest
+
+from polymimic.cli import main
+from polymimic.errors import UserError
+from polymimic.learn.config import _merge, make_config
+from polymimic.learn.distill import DISTILL_PRESETS, DistillConfig, DistillTrainer, ExpertBank
+from polymimic.learn.train import PPOTrainer
+
+
+@pytest.fixture(scope="module")
+def experts(tmp_path_factory):
+    root = tmp_path_factory.mktemp("experts")
+    paths = {}
+    for clip in ("walk", "swing"):
+        PPOTrainer(make_config("tiny", clips=(clip,)), root / clip, show_progress=False).train()
+        paths[clip] = root / clip / "checkpoints" / "best.pt"
+    return paths
+
+
+def _smoke_cfg(experts, ratio):
+    cfg = _merge(DistillConfig(), DISTILL_PRESETS["smoke"], "smoke")
+    cfg.clips = ("walk", "swing")
+    cfg.experts = {k: str(v) for k, v in experts.items()}
+    cfg.dagger_ratio = ratio
+    return cfg
+
+
+def test_expert_bank_routes_each_row_to_its_clip_expert(experts):
+    import torch
+
+    bank = ExpertBank.from_checkpoints(experts)
+    obs = torch.randn(6, bank.experts[0].obs_dim)
+    ids = torch.tensor([0, 1, 1, 0, 1, 0])
+    mean, _ = bank.label(obs, ids)
+    for i, e in enumerate(bank.experts):
+        rows = ids == i
+        torch.testing.assert_close(mean[rows], e.act(obs[rows])[0])
+
+
+def test_distill_warmup_then_dagger_mix(tmp_path, experts):
+    cfg = _smoke_cfg(experts, 0.75)
+    cfg.num_envs = 8
+    trainer = DistillTrainer(cfg, tmp_path / "d", show_progress=False)
+    assert trainer.student_share() == 0.0  # pure BC warm-up first
+    trainer.train()
+    assert trainer.student_share() == 0.75
+    rows = list(csv.DictReader(open(tmp_path / "d" / "metrics.csv")))
+    assert [float(r["student_share"]) for r in rows] == [0.0, 0.75]
+    assert (tmp_path / "d" / "checkpoints" / "best.pt").is_file()
+
+
+def test_distill_bad_inputs(tmp_path, experts):
+    with pytest.raises(UserError, match=r"\[0, 1\]"):
+        DistillTrainer(_smoke_cfg(experts, 1.5), tmp_path / "a")
+    cfg = _smoke_cfg(experts, 0.5)
+    cfg.experts.pop("swing")
+    with pytest.raises(UserError, match="swing"):
+        DistillTrainer(cfg, tmp_path / "b")
+    # an expert whose observation layout differs (other K)
+    other = tmp_path / "other"
+    PPOTrainer(make_config("tiny", clips=("swing",), env={"num_future": 2}), other,
+               show_progress=False).train()  # fmt: skip
+    cfg = _smoke_cfg(experts, 0.5)
+    cfg.experts["swing"] = str(other / "checkpoints" / "best.pt")
+    with pytest.raises(UserError, match="incompatible observation layouts"):
+        DistillTrainer(cfg, tmp_path / "c")
+    assert not (tmp_path / "c").exists()
+
+
+def test_smoke_pipeline_writes_table_and_plots(tmp_path, experts, capsys):
+    edir = tmp_path / "experts"
+    edir.mkdir()
+    for clip, p in experts.items():
+        (edir / f"{clip}.pt").write_bytes(p.read_bytes())
+    out = tmp_path / "results"
+    args = ["pipeline", "--preset", "smoke", "--out", str(out), "--runs", str(tmp_path / "runs"),
+            "--experts-dir", str(edir), "--dagger-ratios", "0,0.75"]  # fmt: skip
+    assert main(args) == 0
+    table = (out / "table1.md").read_text()
+    for row in ("Stage 1: Expert walk", "Stage 2: BC w/o DAgger", "Stage 2: BC 25%, DAgger 75%",
+                "Stage 3: BC 25%, DAgger 75% + PPO", "Baseline: Direct PPO w/o BC"):  # fmt: skip
+        assert row in table
+    rows = list(csv.DictReader(open(out / "table1.csv")))
+    assert {"walk_gt_err", "swing_success"} <= set(rows[0])
+    assert (out / "success_stage2.png").stat().st_size > 1000
+    assert (out / "success_stage3.png").stat().st_size > 1000
+    data = json.loads((out / "table1.json").read_text())
+    assert data["info"]["dagger_ratios"] == [0.0, 0.75]
+
+
+def test_pipeline_rejects_bad_ratio(tmp_path):
+    assert main(["pipeline", "--preset", "smoke", "--dagger-ratios", "0,2", "--out",
+                 str(tmp_path)]) == 2  # fmt: skip
