@@ -63,8 +63,9 @@ def test_distill_bad_inputs(tmp_path, experts):
         DistillTrainer(cfg, tmp_path / "b")
     # an expert whose observation layout differs (other K)
     other = tmp_path / "other"
-    PPOTrainer(make_config("tiny", clips=("swing",), env={"num_future": 2}), other,
-               show_progress=False).train()  # fmt: skip
+    PPOTrainer(
+        make_config("tiny", clips=("swing",), env={"num_future": 2}), other, show_progress=False
+    ).train()
     cfg = _smoke_cfg(experts, 0.5)
     cfg.experts["swing"] = str(other / "checkpoints" / "best.pt")
     with pytest.raises(UserError, match="incompatible observation layouts"):
@@ -78,12 +79,28 @@ def test_smoke_pipeline_writes_table_and_plots(tmp_path, experts, capsys):
     for clip, p in experts.items():
         (edir / f"{clip}.pt").write_bytes(p.read_bytes())
     out = tmp_path / "results"
-    args = ["pipeline", "--preset", "smoke", "--out", str(out), "--runs", str(tmp_path / "runs"),
-            "--experts-dir", str(edir), "--dagger-ratios", "0,0.75"]  # fmt: skip
+    args = [
+        "pipeline",
+        "--preset",
+        "smoke",
+        "--out",
+        str(out),
+        "--runs",
+        str(tmp_path / "runs"),
+        "--experts-dir",
+        str(edir),
+        "--dagger-ratios",
+        "0,0.75",
+    ]
     assert main(args) == 0
     table = (out / "table1.md").read_text()
-    for row in ("Stage 1: Expert walk", "Stage 2: BC w/o DAgger", "Stage 2: BC 25%, DAgger 75%",
-                "Stage 3: BC 25%, DAgger 75% + PPO", "Baseline: Direct PPO w/o BC"):  # fmt: skip
+    for row in (
+        "Stage 1: Expert walk",
+        "Stage 2: BC w/o DAgger",
+        "Stage 2: BC 25%, DAgger 75%",
+        "Stage 3: BC 25%, DAgger 75% + PPO",
+        "Baseline: Direct PPO w/o BC",
+    ):
         assert row in table
     rows = list(csv.DictReader(open(out / "table1.csv")))
     assert {"walk_gt_err", "swing_success"} <= set(rows[0])
@@ -94,5 +111,7 @@ def test_smoke_pipeline_writes_table_and_plots(tmp_path, experts, capsys):
 
 
 def test_pipeline_rejects_bad_ratio(tmp_path):
-    assert main(["pipeline", "--preset", "smoke", "--dagger-ratios", "0,2", "--out",
-                 str(tmp_path)]) == 2  # fmt: skip
+    assert (
+        main(["pipeline", "--preset", "smoke", "--dagger-ratios", "0,2", "--out", str(tmp_path)])
+        == 2
+    )

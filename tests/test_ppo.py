@@ -56,8 +56,11 @@ def test_ppo_update_improves_a_bandit():
     # reward = -(a - 0.5)^2 per action dim: the mean should move towards 0.5
     actor = Actor(2, 1, hidden=(16,), action_std=0.3)
     critic = Critic(2, hidden=(16,))
-    ppo = PPO(actor, critic, PPOConfig(horizon=8, epochs=4, minibatches=2, actor_lr=1e-2,
-                                       critic_lr=1e-2, gamma=0.0))  # fmt: skip
+    ppo = PPO(
+        actor,
+        critic,
+        PPOConfig(horizon=8, epochs=4, minibatches=2, actor_lr=1e-2, critic_lr=1e-2, gamma=0.0),
+    )
     obs = torch.ones(64, 2)
     for _ in range(30):
         buf = RolloutBuffer(8, 64, 2, 1)
@@ -65,9 +68,16 @@ def test_ppo_update_improves_a_bandit():
             with torch.no_grad():
                 mean, std = actor.act(obs)
                 a = mean + std * torch.randn_like(mean)
-                buf.add(obs, a, gaussian_log_prob(mean, std, a), -((a[:, 0] - 0.5) ** 2),
-                        ppo.value(obs), torch.zeros(64), torch.zeros(64, dtype=torch.bool),
-                        torch.ones(64, dtype=torch.bool))  # fmt: skip
+                buf.add(
+                    obs,
+                    a,
+                    gaussian_log_prob(mean, std, a),
+                    -((a[:, 0] - 0.5) ** 2),
+                    ppo.value(obs),
+                    torch.zeros(64),
+                    torch.zeros(64, dtype=torch.bool),
+                    torch.ones(64, dtype=torch.bool),
+                )
         ppo.update(buf)
     final = actor.act(obs)[0].mean().item()
     assert math.isclose(final, 0.5, abs_tol=0.15), final

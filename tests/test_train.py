@@ -27,8 +27,14 @@ def _iterations(run: Path) -> list[int]:
 def test_tiny_expert_run_folder_and_checkpoint(tmp_path):
     run = tmp_path / "walk"
     assert main(["train", "expert", "--clip", "walk", *TINY, "--run", str(run)]) == 0
-    for name in ("config.json", "metrics.csv", "summary.json", "checkpoints/last.pt",
-                 "checkpoints/best.pt", "eval_best.json"):  # fmt: skip
+    for name in (
+        "config.json",
+        "metrics.csv",
+        "summary.json",
+        "checkpoints/last.pt",
+        "checkpoints/best.pt",
+        "eval_best.json",
+    ):
         assert (run / name).is_file(), name
     assert list((run / "tb").glob("events.out.tfevents.*"))
     # weights-only loadable: no arbitrary unpickling
@@ -60,10 +66,28 @@ def test_eval_reproduces_the_saved_results(tmp_path, capsys):
 
 def test_resume_after_kill_loses_nothing_beyond_last_checkpoint(tmp_path):
     run = tmp_path / "walk"
-    cmd = [sys.executable, "-m", "polymimic.cli", "train", "expert", "--clip", "walk", *TINY,
-           "--run", str(run), "--set", "max_iterations=400", "--set", "eval_every=1000"]  # fmt: skip
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                            env={**os.environ, "PYTHONUNBUFFERED": "1"})  # fmt: skip
+    cmd = [
+        sys.executable,
+        "-m",
+        "polymimic.cli",
+        "train",
+        "expert",
+        "--clip",
+        "walk",
+        *TINY,
+        "--run",
+        str(run),
+        "--set",
+        "max_iterations=400",
+        "--set",
+        "eval_every=1000",
+    ]
+    proc = subprocess.Popen(
+        cmd,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        env={**os.environ, "PYTHONUNBUFFERED": "1"},
+    )
     last = run / "checkpoints" / "last.pt"
     deadline = time.time() + 120
     while time.time() < deadline:
@@ -74,8 +98,9 @@ def test_resume_after_kill_loses_nothing_beyond_last_checkpoint(tmp_path):
     proc.wait()
     killed_at = load_checkpoint(last)["iteration"]
     assert 3 <= killed_at < 400
-    resumed = PPOTrainer(None, run, resume=True, show_progress=False,
-                         overrides=[f"max_iterations={killed_at + 3}"])  # fmt: skip
+    resumed = PPOTrainer(
+        None, run, resume=True, show_progress=False, overrides=[f"max_iterations={killed_at + 3}"]
+    )
     assert resumed.iteration == killed_at
     resumed.train()
     final = load_checkpoint(last)
@@ -85,8 +110,9 @@ def test_resume_after_kill_loses_nothing_beyond_last_checkpoint(tmp_path):
 
 
 def _run_cli(args):
-    return subprocess.run([sys.executable, "-m", "polymimic.cli", *args], capture_output=True,
-                          text=True)  # fmt: skip
+    return subprocess.run(
+        [sys.executable, "-m", "polymimic.cli", *args], capture_output=True, text=True
+    )
 
 
 def test_bad_checkpoints_and_clips_fail_cleanly(tmp_path):

@@ -12,6 +12,8 @@ import math
 import torch
 from torch import nn
 
+from polymimic.learn import distributed
+
 ACTIVATIONS = {"relu": nn.ReLU, "elu": nn.ELU, "tanh": nn.Tanh, "silu": nn.SiLU}
 
 
@@ -44,11 +46,16 @@ class ObsNormalizer(nn.Module):
         if self.frozen:
             return
         x = x.reshape(-1, x.shape[-1]).double()
-        n = x.shape[0]
+        # [count, sum, sum of squares], merged across data-parallel ranks
+        moments = torch.cat([x.new_tensor([x.shape[0]]), x.sum(0), (x * x).sum(0)])
+        if distributed.world_size() > 1:
+            torch.distributed.all_reduce(moments)
+        n = moments[0].item()
         if n == 0:
             return
-        b_mean = x.mean(0)
-        b_var = x.var(0, unbiased=False)
+        d = x.shape[-1]
+        b_mean = moments[1 : 1 + d] / n
+        b_var = (moments[1 + d :] / n - b_mean**2).clamp_min(0.0)
         total = self.count + n
         delta = b_mean - self.mean.double()
         new_mean = self.mean.double() + delta * (n / total)

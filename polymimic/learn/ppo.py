@@ -12,6 +12,7 @@ from dataclasses import dataclass
 
 import torch
 
+from polymimic.learn import distributed
 from polymimic.learn.networks import Actor, Critic, ObsNormalizer
 
 
@@ -91,6 +92,7 @@ class PPO:
         self.actor_opt = torch.optim.Adam(actor.net.parameters(), lr=cfg.actor_lr)
         self.critic_opt = torch.optim.Adam(critic.net.parameters(), lr=cfg.critic_lr)
         self.value_norm = ObsNormalizer(1, clip=1e9)  # running stats of the value targets
+        self.params = [*actor.net.parameters(), *critic.net.parameters()]
 
     # critic in "return units"
     def value(self, obs: torch.Tensor) -> torch.Tensor:
@@ -142,13 +144,14 @@ class PPO:
                 self.actor_opt.zero_grad(set_to_none=True)
                 self.critic_opt.zero_grad(set_to_none=True)
                 (actor_loss + cfg.value_coef * value_loss).backward()
+                distributed.average_gradients(self.params)
                 torch.nn.utils.clip_grad_norm_(self.actor.net.parameters(), cfg.max_grad_norm)
                 torch.nn.utils.clip_grad_norm_(self.critic.net.parameters(), cfg.max_grad_norm)
                 self.actor_opt.step()
                 self.critic_opt.step()
                 with torch.no_grad():
                     log_ratio = logp - old_logp[idx]
-                    kl = ((ratio - 1) - log_ratio).mean().item()
+                    kl = distributed.all_reduce_mean(((ratio - 1) - log_ratio).mean()).item()
                     stats["kl"] += kl
                     stats["clip_frac"] += ((ratio - 1).abs() > cfg.clip).float().mean().item()
                 stats["actor_loss"] += actor_loss.item()

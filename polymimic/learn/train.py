@@ -17,6 +17,7 @@ import torch
 from tqdm import tqdm
 
 from polymimic.errors import UserError
+from polymimic.learn import distributed
 from polymimic.learn.checkpoint import load_checkpoint, save_checkpoint
 from polymimic.learn.config import (
     TrainConfig,
@@ -30,11 +31,12 @@ from polymimic.learn.ppo import PPO, RolloutBuffer
 from polymimic.motion.clip import atomic_write
 
 
-def make_env(cfg: TrainConfig, num_envs: int, eval_mode: bool = False):
+def make_env(cfg: TrainConfig, num_envs: int, eval_mode: bool = False, seed_offset: int = 0):
     from polymimic.env.tracking import TrackingEnv, TrackingEnvConfig
     from polymimic.motion.library import MotionLibrary
 
     env_cfg = TrackingEnvConfig.from_dict({"seed": cfg.seed, **cfg.env})
+    env_cfg.seed += seed_offset
     library = MotionLibrary.from_names(list(cfg.clips))
     return TrackingEnv(library, num_envs=num_envs, config=env_cfg, eval_mode=eval_mode)
 
@@ -114,8 +116,11 @@ class PPOTrainer:
         self.kind = kind
         if cfg.threads:
             torch.set_num_threads(cfg.threads)
-        torch.manual_seed(cfg.seed)
-        self.env = make_env(cfg, cfg.num_envs)
+        distributed.init_from_env()
+        self.main = distributed.is_main()
+        rank = distributed.rank()
+        torch.manual_seed(cfg.seed + 1000 * rank)
+        self.env = make_env(cfg, cfg.num_envs, seed_offset=1000 * rank)
         self.obs_layout = self.env.obs_layout
         obs_dim, act_dim = self.env.obs_dim, self.env.act_dim
         self.actor = build_actor(cfg, obs_dim, act_dim)
@@ -129,6 +134,10 @@ class PPOTrainer:
             self._init_from(init_checkpoint)
         if state is not None:
             self._restore(state)
+        distributed.broadcast_module(self.actor)  # identical start on every rank
+        distributed.broadcast_module(self.critic)
+        if not self.main:
+            return
         self.run_dir.mkdir(parents=True, exist_ok=True)
         cfg_json = json.dumps(config_to_dict(cfg), indent=2)
         atomic_write(self.run_dir / "config.json", lambda t: Path(t).write_text(cfg_json))
@@ -222,9 +231,46 @@ class PPOTrainer:
             return True
         return (ev["success"], -ev["gt_err"]) > (self.best["success"], -self.best["gt_err"])
 
+    def _log_eval(self, row: dict) -> dict:
+        ev = self.evaluate()
+        row.update(eval_success=ev["success"], eval_gt_err=round(ev["gt_err"], 5))
+        for name, c in ev["clips"].items():
+            self.tb.add_scalar(f"eval_clip/{name}_gt_err", c["gt_err"], self.iteration)
+        if self._better(ev):
+            self.best = {
+                "iteration": self.iteration,
+                "samples": self.samples,
+                "wall_s": self.wall,
+                "success": ev["success"],
+                "gt_err": ev["gt_err"],
+            }
+            self.save("best.pt")
+            text = json.dumps(ev, indent=2)
+            atomic_write(self.run_dir / "eval_best.json", lambda t: Path(t).write_text(text))
+        return ev
+
+    def _stop_reason(self, last_eval: dict) -> str | None:
+        cfg = self.cfg
+        if (
+            cfg.stop_on_success
+            and self.iteration % cfg.eval_every == 0
+            and last_eval.get("success") == 1.0
+            and last_eval.get("gt_err", 1.0) <= cfg.target_gt_err
+        ):
+            return "success"
+        if cfg.max_samples and self.samples >= cfg.max_samples:
+            return "max_samples"
+        if cfg.max_minutes and self.wall >= cfg.max_minutes * 60:
+            return "max_minutes"
+        if self.iteration >= cfg.max_iterations:
+            return "max_iterations"
+        return None
+
     def train(self) -> dict:
+        """Iterate collect -> update; rank 0 evaluates, logs and checkpoints."""
         cfg = self.cfg
         T, N = cfg.ppo.horizon, cfg.num_envs
+        world = distributed.world_size()
         buf = RolloutBuffer(T, N, self.env.obs_dim, self.env.act_dim)
         obs = self.env.reset()
         start_wall = self.wall
@@ -233,12 +279,12 @@ class PPOTrainer:
             total=cfg.max_iterations,
             initial=self.iteration,
             desc=f"{self.kind} {','.join(cfg.clips)[:40]}",
-            disable=not self.show_progress,
+            disable=not (self.show_progress and self.main),
             dynamic_ncols=True,
         )
         last_eval: dict = {}
-        stop_reason = "max_iterations"
-        while self.iteration < cfg.max_iterations:
+        stop_reason = self._stop_reason(last_eval)
+        while stop_reason is None:
             it_start = time.perf_counter()
             buf.step = 0
             obs, roll = self.collect(buf, obs)
@@ -246,40 +292,28 @@ class PPOTrainer:
             stats = self.ppo.update(buf)
             t_iter = time.perf_counter() - it_start
             self.iteration += 1
-            self.samples += T * N
+            self.samples += T * N * world
             self.wall = start_wall + (time.perf_counter() - t0)
             row = {
                 "iteration": self.iteration,
                 "samples": self.samples,
                 "wall_s": round(self.wall, 2),
-                "samples_per_s": round(T * N / t_iter, 1),
+                "samples_per_s": round(T * N * world / t_iter, 1),
                 "collect_frac": round(t_collect / t_iter, 3),
                 **{k: round(v, 6) for k, v in roll.items()},
                 **{k: round(v, 6) for k, v in stats.items()},
             }
-            if self.iteration % cfg.eval_every == 0 or self.iteration == cfg.max_iterations:
-                ev = self.evaluate()
-                last_eval = ev
-                row.update(eval_success=ev["success"], eval_gt_err=round(ev["gt_err"], 5))
-                for name, c in ev["clips"].items():
-                    self.tb.add_scalar(f"eval_clip/{name}_gt_err", c["gt_err"], self.iteration)
-                if self._better(ev):
-                    self.best = {
-                        "iteration": self.iteration,
-                        "samples": self.samples,
-                        "wall_s": self.wall,
-                        "success": ev["success"],
-                        "gt_err": ev["gt_err"],
-                    }
-                    self.save("best.pt")
-                    atomic_write(
-                        self.run_dir / "eval_best.json",
-                        lambda t, ev=ev: Path(t).write_text(json.dumps(ev, indent=2)),
-                    )
-            for k, v in row.items():
-                if k != "iteration" and isinstance(v, int | float) and math.isfinite(v):
-                    self.tb.add_scalar(k, v, self.iteration)
-            self.metrics.write(row)
+            if self.main:
+                if self.iteration % cfg.eval_every == 0 or self.iteration == cfg.max_iterations:
+                    last_eval = self._log_eval(row)
+                for k, v in row.items():
+                    if k != "iteration" and isinstance(v, int | float) and math.isfinite(v):
+                        self.tb.add_scalar(k, v, self.iteration)
+                self.metrics.write(row)
+                if self.iteration % cfg.save_every == 0:
+                    self.save()
+                stop_reason = self._stop_reason(last_eval)
+            stop_reason = distributed.broadcast_object(stop_reason)
             bar.update(1)
             bar.set_postfix(
                 sps=f"{row['samples_per_s']:.0f}",
@@ -287,35 +321,18 @@ class PPOTrainer:
                 succ=f"{last_eval.get('success', float('nan')):.2f}",
                 gt=f"{last_eval.get('gt_err', float('nan')):.3f}",
             )
-            if self.iteration % cfg.save_every == 0:
-                self.save()
-            reached = (
-                cfg.stop_on_success
-                and last_eval.get("success") == 1.0
-                and last_eval.get("gt_err", 1.0) <= cfg.target_gt_err
-                and self.iteration % cfg.eval_every == 0
-            )
-            if reached:
-                stop_reason = "success"
-                break
-            if cfg.max_samples and self.samples >= cfg.max_samples:
-                stop_reason = "max_samples"
-                break
-            if cfg.max_minutes and self.wall >= cfg.max_minutes * 60:
-                stop_reason = "max_minutes"
-                break
         bar.close()
-        self.save()
-        self.tb.close()
         summary = {
             "stop_reason": stop_reason,
             "iteration": self.iteration,
             "samples": self.samples,
             "wall_s": round(self.wall, 1),
+            "world_size": world,
             "best": self.best,
         }
-        atomic_write(
-            self.run_dir / "summary.json",
-            lambda t: Path(t).write_text(json.dumps(summary, indent=2)),
-        )
+        if self.main:
+            self.save()
+            self.tb.close()
+            text = json.dumps(summary, indent=2)
+            atomic_write(self.run_dir / "summary.json", lambda t: Path(t).write_text(text))
         return summary
