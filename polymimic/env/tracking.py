@@ -1,0 +1,411 @@
+"""The batched motion-tracking environment: N humanoids imitating clips of a MotionLibrary.
+
+One control step (30 Hz by default):
+
+1. actions (N, 69) -> PD targets (``action_mode``), written to the simulator, physics stepped;
+2. time advances by dt; the reference is queried once for now and the K future frames;
+3. reward terms, tracking errors, early termination and clip-end truncation;
+4. observations (heading frame); envs that ended are reset (RSI) and their observation rows
+   replaced; the pre-reset observations are returned as ``info["final_obs"]`` for bootstrapping.
+
+Spawn offsets: each env's character lives at ``reference + spawn_offset`` (xy respawn shift and
+terrain height in z). The offset is added in exactly one place, :meth:`TrackingEnv._spawn`,
+and removed in exactly one place, :meth:`TrackingEnv._sim_bodies`, which every reward,
+observation and metric reads. On flat ground the offsets change nothing physically.
+
+No Python loop over envs anywhere in the step path.
+"""
+
+from __future__ import annotations
+
+import math
+from contextlib import contextmanager
+from dataclasses import asdict, dataclass, field, fields
+
+import torch
+
+from polymimic import humanoid
+from polymimic.env import observations as O
+from polymimic.env import rewards as R
+from polymimic.env import terminations as T
+from polymimic.errors import UserError
+from polymimic.eval import metrics as M
+from polymimic.rotations import quat_to_matrix
+from polymimic.sim.base import SimConfig
+
+Tensor = torch.Tensor
+
+ACTION_MODES = ("absolute", "residual")
+DRIVES = ("policy", "reference")
+
+
+@dataclass
+class TrackingEnvConfig:
+    """Every environment default lives here. Nested ``sim``/``reward`` accept dicts too."""
+
+    num_future: int = 2  # K future target frames in the observation (PM2 single-clip: 2)
+    # "absolute": PD target = action_scale * clip(a, -1, 1)   (PM2: pi * a, offset 0, SMPL)
+    # "residual": PD target = reference dof_pos at t + dt + residual_scale * clip(a, -1, 1)
+    action_mode: str = "absolute"
+    action_scale: float = math.pi  # rad per unit action, absolute mode
+    residual_scale: float = 0.5  # rad per unit action, residual mode
+    action_clip: float = 1.0  # actions are clamped to [-action_clip, action_clip]
+    early_termination: bool = True
+    termination_threshold: float = 0.25  # m, max per-body error (PM2 flat ground)
+    grace_steps: int = 5  # steps after a reset without termination or energy penalty
+    start_prob: float = 0.2  # share of resets at t = 0 (the rest uniform in the clip)
+    drive: str = "policy"  # "reference": the state is set from the clip every step (checks)
+    spawn_spacing: float = 0.0  # m; > 0 spreads envs on an xy grid (offsets, removed again)
+    spawn_jitter: float = 0.0  # m; uniform random xy offset added at every reset
+    seed: int = 0
+    # torch threads for the env's own tensor work (restored afterwards; 0: leave as is). One
+    # thread is faster here: the kernels are small, and a second thread that the OS or the
+    # simulator's pool preempts stalls every parallel region (2-10x slower on a busy box).
+    torch_threads: int = 1
+    sim: SimConfig = field(default_factory=SimConfig)
+    reward: R.RewardConfig = field(default_factory=R.RewardConfig)
+
+    def __post_init__(self):
+        if isinstance(self.sim, dict):
+            self.sim = SimConfig.from_dict(self.sim)
+        if isinstance(self.reward, dict):
+            try:
+                self.reward = R.RewardConfig(**self.reward)
+            except TypeError as e:
+                raise UserError(f"bad reward config: {e}") from None
+        if self.action_mode not in ACTION_MODES:
+            raise UserError(f"action_mode must be one of {ACTION_MODES}, got '{self.action_mode}'")
+        if self.drive not in DRIVES:
+            raise UserError(f"drive must be one of {DRIVES}, got '{self.drive}'")
+        if int(self.num_future) != self.num_future or self.num_future < 0:
+            raise UserError(f"num_future must be an integer >= 0, got {self.num_future}")
+        if not 0.0 <= self.start_prob <= 1.0:
+            raise UserError(f"start_prob must be in [0, 1], got {self.start_prob}")
+        if self.grace_steps < 0:
+            raise UserError(f"grace_steps must be >= 0, got {self.grace_steps}")
+        if not self.termination_threshold > 0:
+            raise UserError(f"termination_threshold must be > 0, got {self.termination_threshold}")
+        for name in ("action_scale", "residual_scale", "action_clip"):
+            if not getattr(self, name) > 0:
+                raise UserError(f"{name} must be > 0, got {getattr(self, name)}")
+        if self.spawn_spacing < 0 or self.spawn_jitter < 0:
+            raise UserError("spawn_spacing and spawn_jitter must be >= 0")
+        if self.torch_threads < 0:
+            raise UserError(f"torch_threads must be >= 0, got {self.torch_threads}")
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["sim"] = self.sim.to_dict()
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> TrackingEnvConfig:
+        names = {f.name for f in fields(cls)}
+        unknown = set(d) - names
+        if unknown:
+            raise UserError(f"unknown env config field(s) {sorted(unknown)}")
+        return cls(**d)
+
+
+@dataclass
+class BodyState:
+    """World-frame body state with spawn offsets removed; (N, 24, 3|4) each."""
+
+    pos: Tensor
+    quat: Tensor
+    rotmat: Tensor
+    lin_vel: Tensor
+    ang_vel: Tensor
+
+
+class TrackingEnv:
+    """N humanoids tracking clips of ``library``; torch tensors in, torch tensors out.
+
+    ``eval_mode``: no early termination, every env starts its clip at t = 0, and env i always
+    tracks clip ``eval_clip_ids[i]`` (default i mod num_clips). Clip ends still truncate and
+    auto-reset (to t = 0 of the same clip).
+    """
+
+    act_dim = humanoid.NUM_DOF
+
+    def __init__(
+        self,
+        library,
+        num_envs: int,
+        config: TrackingEnvConfig | None = None,
+        eval_mode: bool = False,
+        eval_clip_ids: Tensor | None = None,
+        sim=None,
+    ):
+        if isinstance(num_envs, bool) or int(num_envs) != num_envs or num_envs <= 0:
+            raise UserError(f"num_envs must be a positive integer, got {num_envs}")
+        self.config = config if config is not None else TrackingEnvConfig()
+        if isinstance(self.config, dict):
+            self.config = TrackingEnvConfig.from_dict(self.config)
+        cfg = self.config
+        self.library = library
+        self.num_envs = n = int(num_envs)
+        self.eval_mode = bool(eval_mode)
+        if sim is None:
+            from polymimic.sim.cpu import CpuSim
+
+            sim = CpuSim(n, cfg.sim)
+        if sim.num_envs != n:
+            raise ValueError(f"sim has {sim.num_envs} envs, env wants {n}")
+        self.sim = sim
+        self.dt = float(sim.control_dt)
+        self.num_future = int(cfg.num_future)
+        self._num_query = max(self.num_future, 1)  # residual actions need the next frame
+        self.obs_dim = O.obs_dim(self.num_future)
+        self.obs_layout = O.obs_layout(self.num_future)
+        self.generator = torch.Generator().manual_seed(int(cfg.seed))
+
+        if eval_clip_ids is None:
+            eval_clip_ids = torch.arange(n) % library.num_clips
+        eval_clip_ids = torch.as_tensor(eval_clip_ids, dtype=torch.long).reshape(-1)
+        if eval_clip_ids.shape != (n,):
+            raise UserError(f"eval_clip_ids needs {n} entries, got {tuple(eval_clip_ids.shape)}")
+        if eval_clip_ids.min() < 0 or eval_clip_ids.max() >= library.num_clips:
+            raise UserError(f"eval_clip_ids must be in [0, {library.num_clips}), got out of range")
+        self.eval_clip_ids = eval_clip_ids
+
+        self.clip_ids = torch.zeros(n, dtype=torch.long)
+        self.times = torch.zeros(n, dtype=torch.float64)
+        self.episode_step = torch.zeros(n, dtype=torch.long)
+        self.spawn_offset = torch.zeros(n, 3)
+        self._durations = library.durations.to(torch.float64)
+        self._grid = self._grid_offsets(n, cfg.spawn_spacing)
+        self._k = torch.arange(1, self._num_query + 1, dtype=torch.float64) * self.dt
+        self._next_ref_dof_pos = torch.zeros(n, humanoid.NUM_DOF)
+        self._all = torch.arange(n)
+        self.obs: Tensor | None = None
+        self._stale = False
+
+    # ---------------------------------------------------------------- public
+    @property
+    def sim_info(self) -> dict:
+        """Sim rate and actuation plus the action mapping; JSON-able, for checkpoints."""
+        cfg = self.config
+        return {
+            **self.sim.info(),
+            "action_mode": cfg.action_mode,
+            "action_scale": cfg.action_scale if cfg.action_mode == "absolute" else None,
+            "residual_scale": cfg.residual_scale if cfg.action_mode == "residual" else None,
+            "action_clip": cfg.action_clip,
+        }
+
+    def reset(self, seed: int | None = None) -> Tensor:
+        """Reset every env (RSI, or clip starts in eval mode); returns observations (N, D)."""
+        with _torch_threads(self.config.torch_threads):
+            if seed is not None:
+                self.generator.manual_seed(int(seed))
+            self.obs = torch.zeros(self.num_envs, self.obs_dim)
+            self._reset_envs(self._all, self.obs)
+        return self.obs
+
+    def step(self, actions) -> tuple[Tensor, Tensor, Tensor, Tensor, dict]:
+        """Advance one control step: ``(obs, reward, terminated, truncated, info)``.
+
+        terminated: tracking failure or simulator divergence (do not bootstrap); truncated: the
+        clip ended (bootstrap from ``info["final_obs"]``). Ended envs are reset before return.
+        """
+        with _torch_threads(self.config.torch_threads):
+            return self._step(actions)
+
+    def _step(self, actions):
+        if self.obs is None:
+            self.reset()
+        cfg = self.config
+        a = self._check_actions(actions)
+        if cfg.drive == "policy":
+            diverged = self.sim.step(self._pd_targets(a))
+        else:
+            diverged = torch.zeros(self.num_envs, dtype=torch.bool)
+        self.times += self.dt
+        self.episode_step += 1
+        ref, future, time_to = self._query(self.clip_ids, self.times)
+        if cfg.drive == "reference":
+            self._spawn(self._all, ref.qpos, ref.qvel)
+        self._stale = False  # step (or the reference drive's forward) refreshed every env
+        sim = self._sim_bodies()
+
+        in_grace = self.episode_step <= cfg.grace_steps
+        power = R.actuator_power(self.sim.actuator_force, self.sim.qvel[:, 6:].float())
+        terms = R.reward_terms(
+            sim.pos, sim.quat, sim.lin_vel, sim.ang_vel,
+            ref.body_pos, ref.body_quat, ref.body_lin_vel, ref.body_ang_vel,
+            power, in_grace, cfg.reward,
+        )  # fmt: skip
+        reward = R.total_reward(terms, cfg.reward)
+        errs = T.body_pos_errors(sim.pos, ref.body_pos)
+        gt = errs.mean(-1)
+        max_err = errs.amax(-1)
+
+        failed = torch.zeros_like(diverged)
+        if cfg.early_termination and not self.eval_mode:
+            failed = T.tracking_failed(max_err, self.episode_step, cfg.termination_threshold,
+                                       cfg.grace_steps)  # fmt: skip
+        terminated = failed | diverged
+        truncated = T.clip_ended(self.times, self._durations[self.clip_ids], self.dt) & ~terminated
+
+        obs = self._observe(sim, future, time_to)
+        if diverged.any():  # keep garbage out of the learner: zero obs and reward
+            obs[diverged] = 0.0
+            reward = torch.where(diverged, torch.zeros_like(reward), reward)
+            for v in terms.values():
+                v[diverged] = 0.0
+            gt = torch.where(diverged, torch.full_like(gt, float("nan")), gt)
+
+        info = {
+            "reward_terms": {k: float(v.mean()) for k, v in terms.items()},
+            "gt_err": gt,
+            "max_body_err": max_err,
+            "diverged": diverged,
+            "clip_ids": self.clip_ids.clone(),
+            "times": self.times.clone(),
+            "episode_step": self.episode_step.clone(),
+            "divergence_count": int(self.sim.divergence_count),
+        }
+        info["reward_terms"]["total"] = float(reward.mean())
+        done = terminated | truncated
+        info["final_obs"] = obs
+        if done.any():
+            obs = obs.clone()
+            self._reset_envs(done.nonzero().squeeze(-1), obs)
+        self.obs = obs
+        return obs, reward, terminated, truncated, info
+
+    def sync_kinematics(self) -> None:
+        """Recompute the simulator's body tensors of envs reset since the last step.
+
+        (Resets skip that forward pass for speed; ``step`` does not need it.)"""
+        if self._stale:
+            self.sim.forward()
+            self._stale = False
+
+    def gt_err(self) -> Tensor:
+        """(N,) gt_err of the simulator now against the reference now (offsets removed)."""
+        self.sync_kinematics()
+        ref = self.library.state(self.clip_ids, self.times)
+        return M.gt_err(self._sim_bodies().pos, ref.body_pos)
+
+    # ---------------------------------------------------------------- spawn offsets
+    def _spawn(self, ids: Tensor, qpos: Tensor, qvel: Tensor, forward: bool = True) -> None:
+        """THE one place where spawn offsets are applied: reference state -> simulator."""
+        qpos = qpos.to(torch.float64).clone()
+        qpos[:, :3] += self.spawn_offset[ids].to(torch.float64)
+        self.sim.set_state(ids, qpos, qvel, forward=forward)
+
+    def _sim_bodies(self) -> BodyState:
+        """THE one place where spawn offsets are removed: simulator -> reference frame."""
+        s = self.sim
+        return BodyState(s.body_pos - self.spawn_offset[:, None], s.body_quat, s.body_rotmat,
+                         s.body_lin_vel, s.body_ang_vel)  # fmt: skip
+
+    @staticmethod
+    def _grid_offsets(n: int, spacing: float) -> Tensor:
+        out = torch.zeros(n, 3)
+        if spacing > 0:
+            cols = math.ceil(math.sqrt(n))
+            i = torch.arange(n)
+            out[:, 0] = (i % cols).float() * spacing
+            out[:, 1] = (i // cols).float() * spacing
+        return out
+
+    # ---------------------------------------------------------------- internals
+    def _check_actions(self, actions) -> Tensor:
+        a = torch.as_tensor(actions)
+        shape = (self.num_envs, self.act_dim)
+        if tuple(a.shape) != shape:
+            raise ValueError(f"actions must have shape {shape}, got {tuple(a.shape)}")
+        if not a.is_floating_point():
+            raise ValueError(f"actions must be floating point, got {a.dtype}")
+        a = a.detach().to(torch.float32)
+        if not torch.isfinite(a).all():
+            bad = (~torch.isfinite(a)).any(-1).nonzero().squeeze(-1)[:8].tolist()
+            raise ValueError(f"actions hold NaN or inf (envs {bad}...)")
+        return a
+
+    def _pd_targets(self, a: Tensor) -> Tensor:
+        cfg = self.config
+        a = a.clamp(-cfg.action_clip, cfg.action_clip)
+        if cfg.action_mode == "absolute":
+            return a * cfg.action_scale
+        return self._next_ref_dof_pos + cfg.residual_scale * a
+
+    def _query(self, clip_ids: Tensor, times: Tensor):
+        """Reference now and at the next frames (clamped to the clip end) in one library call."""
+        dur = self._durations[clip_ids]
+        fut_t = torch.minimum(times[:, None] + self._k, dur[:, None])
+        all_t = torch.cat([times[:, None], fut_t], dim=1)
+        st = self.library.state(clip_ids[:, None].expand(all_t.shape), all_t)
+        ref = _index_state(st, 0)
+        future = _slice_state(st, 1)
+        return ref, future, (fut_t - times[:, None]).float()
+
+    def _observe(self, bodies: BodyState, future, time_to: Tensor, ids: Tensor | None = None):
+        """Observations of all envs, or of envs ``ids`` (``bodies``/``future`` restricted)."""
+        pos, rotmat, lin, ang = bodies.pos, bodies.rotmat, bodies.lin_vel, bodies.ang_vel
+        k = self.num_future
+        if k > 0:
+            obs = O.tracking_obs(pos, rotmat, lin, ang, future.body_pos[:, :k],
+                                 future.body_quat[:, :k], time_to[:, :k])  # fmt: skip
+        else:
+            obs = O.self_obs(pos, rotmat, lin, ang)
+        if ids is None:
+            self._next_ref_dof_pos = future.dof_pos[:, 0].clone()
+        else:
+            self._next_ref_dof_pos[ids] = future.dof_pos[:, 0]
+        return obs
+
+    def _reset_envs(self, ids: Tensor, obs_out: Tensor) -> None:
+        """Reference state initialisation of envs ``ids``; writes their rows of ``obs_out``."""
+        cfg = self.config
+        m = len(ids)
+        if m == 0:
+            return
+        if self.eval_mode:
+            clips = self.eval_clip_ids[ids]
+            times = torch.zeros(m, dtype=torch.float64)
+        else:
+            clips, times = self.library.sample(m, generator=self.generator,
+                                               start_prob=cfg.start_prob)  # fmt: skip
+            times = times.to(torch.float64)
+        offset = self._grid[ids].clone()
+        if cfg.spawn_jitter > 0:
+            offset[:, :2] += (torch.rand(m, 2, generator=self.generator) * 2 - 1) * cfg.spawn_jitter
+        self.spawn_offset[ids] = offset
+        self.clip_ids[ids] = clips
+        self.times[ids] = times
+        self.episode_step[ids] = 0
+        ref, future, time_to = self._query(clips, times)
+        self._spawn(ids, ref.qpos, ref.qvel, forward=False)
+        self._stale = True
+        # The simulator's kinematics of a state set from the reference equal the reference's
+        # (clips are made by our model's FK), so observe the reference and skip a forward pass.
+        bodies = BodyState(ref.body_pos, ref.body_quat, quat_to_matrix(ref.body_quat),
+                           ref.body_lin_vel, ref.body_ang_vel)  # fmt: skip
+        obs_out[ids] = self._observe(bodies, future, time_to, ids)
+
+
+@contextmanager
+def _torch_threads(n: int):
+    old = torch.get_num_threads()
+    if n <= 0 or n == old:
+        yield
+        return
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(old)
+
+
+def _index_state(st, k: int):
+    """MotionState [N, K] -> its frame k, [N]."""
+    return type(st)(**{f.name: getattr(st, f.name)[:, k] for f in fields(st)})
+
+
+def _slice_state(st, start: int):
+    """MotionState [N, K] -> frames start.., [N, K - start]."""
+    return type(st)(**{f.name: getattr(st, f.name)[:, start:] for f in fields(st)})

@@ -1,0 +1,1 @@
+"""Shipping policies outside polymimic: ONNX export (:mod:`polymimic.export.onnx`)."""

@@ -1,0 +1,455 @@
+"""BVH files: a small parser of our own, forward kinematics, crop/resample, and the importer.
+
+Conventions of the parsed result (:class:`BvhMotion`):
+
+- the file's frame (for ACCAD and SMPL: x left, y up, z forward) is converted ONCE, on reading,
+  to MuJoCo's z-up frame (x forward, y left, z up): ``(x_mj, y_mj, z_mj) = (z, x, y)``. This is
+  a pure axis permutation, so it is a rotation and FK commutes with it;
+- lengths are converted to metres (``unit_scale``, default 0.01: BVH files here are in cm);
+- each joint's local rotation is the product of its rotation channels in the order they are
+  listed (intrinsic reading): ``Zrotation Xrotation Yrotation`` gives ``R = Rz Rx Ry``;
+- position channels are absolute: the root's OFFSET is ignored and its position comes from the
+  channels alone; a non-root joint with position channels takes them in place of its OFFSET;
+- End Sites are joints without channels, named ``<parent>_End``.
+
+Every problem with the input raises :class:`polymimic.errors.UserError` whose message starts
+with the file path and names the problem.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import re
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+from polymimic.errors import UserError
+
+# v_mj = P @ v_file for the (x left, y up, z forward) file frame.
+FILE_TO_MJ = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+CM = 0.01
+FPS_TOLERANCE = 1e-3  # relative; Frame Time 0.0333333 counts as 30 fps
+_ROT_CHANNELS = {"Xrotation": 0, "Yrotation": 1, "Zrotation": 2}
+_POS_CHANNELS = {"Xposition": 0, "Yposition": 1, "Zposition": 2}
+_NUMBER = re.compile(r"^[+-]?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?$|^[+-]?(nan|inf|infinity)$", re.I)
+
+
+@dataclass
+class BvhSkeleton:
+    names: list[str]  # joints in file order (parents first); End Sites are "<parent>_End"
+    parents: np.ndarray  # (J,) int, -1 for the root
+    offsets: np.ndarray  # (J, 3) in the file's frame and units
+    channels: list[list[str]]  # per joint, in file order; End Sites have none
+
+    @property
+    def num_channels(self) -> int:
+        return sum(len(c) for c in self.channels)
+
+    def index(self, name: str) -> int:
+        return self.names.index(name)
+
+
+@dataclass
+class BvhFile:
+    path: Path
+    skeleton: BvhSkeleton
+    frame_time: float  # s
+    values: np.ndarray  # (F, C) raw channel values, file units and degrees
+
+
+@dataclass
+class BvhMotion:
+    """A BVH motion in MuJoCo z-up metres: local joint rotations and joint translations."""
+
+    path: Path
+    names: list[str]
+    parents: np.ndarray  # (J,)
+    offsets: np.ndarray  # (J, 3) rest offsets, MuJoCo frame, metres (root entry unused)
+    local_rot: np.ndarray  # (F, J, 3, 3) local rotation matrices, MuJoCo frame
+    local_pos: np.ndarray  # (F, J, 3) joint position in its parent frame (root: world), m
+    fps: float
+    source_fps: float
+    start_s: float = 0.0  # time of frame 0 in the source file
+
+    @property
+    def num_frames(self) -> int:
+        return int(self.local_rot.shape[0])
+
+    def index(self, name: str) -> int:
+        try:
+            return self.names.index(name)
+        except ValueError:
+            raise UserError(f"{self.path}: the BVH skeleton has no joint '{name}'") from None
+
+    def fk(self) -> tuple[np.ndarray, np.ndarray]:
+        """World joint positions (F, J, 3) [m] and rotations (F, J, 3, 3), MuJoCo z-up."""
+        F, J = self.local_rot.shape[:2]
+        pos = np.zeros((F, J, 3))
+        rot = np.zeros((F, J, 3, 3))
+        for j in range(J):
+            p = self.parents[j]
+            if p < 0:
+                rot[:, j] = self.local_rot[:, j]
+                pos[:, j] = self.local_pos[:, j]
+            else:
+                rot[:, j] = rot[:, p] @ self.local_rot[:, j]
+                pos[:, j] = pos[:, p] + np.einsum("fab,fb->fa", rot[:, p], self.local_pos[:, j])
+        return pos, rot
+
+
+# --------------------------------------------------------------------------------------------
+# Parsing
+
+
+class _Tokens:
+    def __init__(self, path: Path, text: str):
+        self.path = path
+        self.items: list[tuple[str, int]] = []
+        for lineno, line in enumerate(text.splitlines(), start=1):
+            self.items.extend((tok, lineno) for tok in line.split())
+        self.i = 0
+
+    def fail(self, msg: str, lineno: int | None = None):
+        where = f" (line {lineno})" if lineno else ""
+        raise UserError(f"{self.path}: {msg}{where}")
+
+    def peek(self) -> str | None:
+        return self.items[self.i][0] if self.i < len(self.items) else None
+
+    def line(self) -> int | None:
+        return self.items[min(self.i, len(self.items) - 1)][1] if self.items else None
+
+    def next(self, what: str) -> str:
+        if self.i >= len(self.items):
+            self.fail(f"truncated file: expected {what}, found end of file")
+        tok = self.items[self.i][0]
+        self.i += 1
+        return tok
+
+    def expect(self, word: str) -> None:
+        lineno = self.line()
+        tok = self.next(f"'{word}'")
+        if tok != word:
+            self.fail(f"expected '{word}', found '{tok}'", lineno)
+
+    def number(self, what: str) -> float:
+        lineno = self.line()
+        tok = self.next(what)
+        if not _NUMBER.match(tok):
+            self.fail(f"malformed number '{tok}' for {what}", lineno)
+        value = float(tok)
+        if not math.isfinite(value):
+            self.fail(f"NaN or infinite value '{tok}' for {what}", lineno)
+        return value
+
+
+def _parse_joint(tk: _Tokens, skel: BvhSkeleton, name: str, parent: int) -> None:
+    idx = len(skel.names)
+    if name in skel.names:
+        tk.fail(f"joint name '{name}' appears twice", tk.line())
+    skel.names.append(name)
+    skel.parents.append(parent)  # type: ignore[attr-defined]
+    skel.channels.append([])
+    tk.expect("{")
+    tk.expect("OFFSET")
+    skel.offsets.append([tk.number(f"OFFSET of '{name}'") for _ in range(3)])  # type: ignore
+    while True:
+        lineno = tk.line()
+        tok = tk.next(f"'}}' closing joint '{name}'")
+        if tok == "}":
+            return
+        if tok == "CHANNELS":
+            if skel.channels[idx]:
+                tk.fail(f"joint '{name}' has two CHANNELS lines", lineno)
+            count_tok = tk.next("channel count")
+            if not count_tok.isdigit():
+                tk.fail(f"malformed channel count '{count_tok}' for joint '{name}'", lineno)
+            for _ in range(int(count_tok)):
+                ch = tk.next(f"a channel name of joint '{name}'")
+                if ch not in _ROT_CHANNELS and ch not in _POS_CHANNELS:
+                    tk.fail(f"unknown channel '{ch}' in joint '{name}'", lineno)
+                skel.channels[idx].append(ch)
+        elif tok == "JOINT":
+            _parse_joint(tk, skel, tk.next("joint name"), idx)
+        elif tok == "End":
+            tk.expect("Site")
+            end = f"{name}_End"
+            _parse_joint(tk, skel, end, idx)
+            if skel.channels[skel.names.index(end)]:
+                tk.fail(f"End Site of '{name}' must not have channels", lineno)
+        else:
+            tk.fail(f"unexpected '{tok}' in joint '{name}'", lineno)
+
+
+def parse_bvh_text(text: str, path: str | Path = "<string>") -> BvhFile:
+    """Parse BVH text; ``path`` is only used to name the file in error messages."""
+    path = Path(path)
+    lines = text.splitlines()
+    try:
+        m_line = next(i for i, ln in enumerate(lines) if ln.strip() == "MOTION")
+    except StopIteration:
+        raise UserError(f"{path}: missing MOTION section (is the file truncated?)") from None
+    tk = _Tokens(path, "\n".join(lines[:m_line]))
+    if tk.peek() != "HIERARCHY":
+        tk.fail("missing HIERARCHY section at the start of the file")
+    tk.next("HIERARCHY")
+    tk.expect("ROOT")
+    skel = BvhSkeleton(names=[], parents=[], offsets=[], channels=[])  # type: ignore[arg-type]
+    _parse_joint(tk, skel, tk.next("root joint name"), -1)
+    if tk.peek() is not None:
+        tk.fail(f"unexpected '{tk.peek()}' after the hierarchy (only one ROOT is supported)")
+    skel.parents = np.asarray(skel.parents, dtype=np.int64)
+    skel.offsets = np.asarray(skel.offsets, dtype=np.float64)
+
+    rest = [(i + 1, ln.strip()) for i, ln in enumerate(lines) if i > m_line and ln.strip()]
+    frames = _header_value(path, rest, 0, "Frames:")
+    frame_time = _header_value(path, rest, 1, "Frame Time:")
+    if not frames.isdigit():
+        raise UserError(f"{path}: malformed frame count '{frames}' (line {rest[0][0]})")
+    n_frames = int(frames)
+    if n_frames == 0:
+        raise UserError(f"{path}: the file has zero frames")
+    if not _NUMBER.match(frame_time):
+        raise UserError(f"{path}: malformed Frame Time '{frame_time}' (line {rest[1][0]})")
+    dt = float(frame_time)
+    if not (math.isfinite(dt) and dt > 0):
+        raise UserError(f"{path}: Frame Time must be > 0, got {frame_time}")
+    n_ch = skel.num_channels
+    data = rest[2:]
+    values = np.zeros((n_frames, n_ch))
+    if len(data) < n_frames:
+        raise UserError(
+            f"{path}: truncated file: Frames says {n_frames} but only {len(data)} frame lines "
+            "follow"
+        )
+    if len(data) > n_frames:
+        raise UserError(
+            f"{path}: Frames says {n_frames} but {len(data)} frame lines follow "
+            f"(line {data[n_frames][0]} is extra)"
+        )
+    for f, (lineno, line) in enumerate(data):
+        toks = line.split()
+        if len(toks) != n_ch:
+            kind = "fewer" if len(toks) < n_ch else "more"
+            raise UserError(
+                f"{path}: frame {f} has {kind} values ({len(toks)}) than channels ({n_ch}) "
+                f"(line {lineno}); the file may be truncated"
+            )
+        for c, tok in enumerate(toks):
+            if not _NUMBER.match(tok):
+                raise UserError(f"{path}: malformed number '{tok}' in frame {f} (line {lineno})")
+            values[f, c] = float(tok)
+        if not np.all(np.isfinite(values[f])):
+            raise UserError(f"{path}: NaN or infinite value in frame {f} (line {lineno})")
+    return BvhFile(path=path, skeleton=skel, frame_time=dt, values=values)
+
+
+def _header_value(path: Path, rest: list[tuple[int, str]], i: int, key: str) -> str:
+    if len(rest) <= i:
+        raise UserError(f"{path}: truncated file: '{key}' missing after MOTION")
+    lineno, line = rest[i]
+    if not line.startswith(key):
+        raise UserError(
+            f"{path}: expected '{key}' after MOTION, found '{line[:40]}' (line {lineno})"
+        )
+    return line[len(key) :].strip()
+
+
+def read_bvh(path: str | Path) -> BvhFile:
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8", errors="strict")
+    except FileNotFoundError:
+        raise UserError(f"{path}: no such file") from None
+    except UnicodeDecodeError:
+        raise UserError(f"{path}: not a text BVH file (not valid UTF-8/ASCII)") from None
+    except OSError as e:
+        raise UserError(f"{path}: cannot read ({e.strerror})") from None
+    return parse_bvh_text(text, path)
+
+
+# --------------------------------------------------------------------------------------------
+# Channels -> local transforms in MuJoCo frame
+
+
+def axis_rotation(axis: int, angle_rad: np.ndarray) -> np.ndarray:
+    """(..., 3, 3) rotation about a coordinate axis (0=x, 1=y, 2=z)."""
+    c, s = np.cos(angle_rad), np.sin(angle_rad)
+    m = np.zeros((*np.shape(angle_rad), 3, 3))
+    i, j = [(1, 2), (2, 0), (0, 1)][axis]
+    m[..., axis, axis] = 1.0
+    m[..., i, i] = c
+    m[..., j, j] = c
+    m[..., i, j] = -s
+    m[..., j, i] = s
+    return m
+
+
+def to_motion(bvh: BvhFile, unit_scale: float = CM) -> BvhMotion:
+    """Local rotations/translations per frame, converted to MuJoCo z-up metres."""
+    skel = bvh.skeleton
+    F, J = bvh.values.shape[0], len(skel.names)
+    rot_file = np.broadcast_to(np.eye(3), (F, J, 3, 3)).copy()
+    pos_file = np.broadcast_to(skel.offsets, (F, J, 3)).copy()
+    col = 0
+    for j, chans in enumerate(skel.channels):
+        if skel.parents[j] < 0 and any(ch in _POS_CHANNELS for ch in chans):
+            pos_file[:, j] = 0.0  # the root OFFSET is ignored; its channels are absolute
+        for ch in chans:
+            v = bvh.values[:, col]
+            col += 1
+            if ch in _POS_CHANNELS:
+                pos_file[:, j, _POS_CHANNELS[ch]] = v
+            else:
+                rot_file[:, j] = rot_file[:, j] @ axis_rotation(_ROT_CHANNELS[ch], np.radians(v))
+    P = FILE_TO_MJ
+    local_rot = P @ rot_file @ P.T
+    local_pos = pos_file @ P.T * unit_scale
+    fps = 1.0 / bvh.frame_time
+    if abs(fps - round(fps)) < 1e-4 * fps:
+        fps = float(round(fps))  # Frame Time 0.0333333 is 30 fps, rounded in the file
+    return BvhMotion(
+        path=bvh.path,
+        names=list(skel.names),
+        parents=skel.parents.copy(),
+        offsets=skel.offsets @ P.T * unit_scale,
+        local_rot=local_rot,
+        local_pos=local_pos,
+        fps=fps,
+        source_fps=fps,
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# Crop and resample
+
+
+def matrix_to_quat_np(m: np.ndarray) -> np.ndarray:
+    """(..., 3, 3) -> (..., 4) wxyz, w >= 0."""
+    from scipy.spatial.transform import Rotation
+
+    shape = m.shape[:-2]
+    q = Rotation.from_matrix(m.reshape(-1, 3, 3)).as_quat()  # xyzw
+    q = np.concatenate([q[:, 3:], q[:, :3]], axis=1)
+    q *= np.where(q[:, :1] < 0, -1.0, 1.0)
+    return q.reshape(*shape, 4)
+
+
+def quat_to_matrix_np(q: np.ndarray) -> np.ndarray:
+    from scipy.spatial.transform import Rotation
+
+    shape = q.shape[:-1]
+    flat = q.reshape(-1, 4)
+    return Rotation.from_quat(flat[:, [1, 2, 3, 0]]).as_matrix().reshape(*shape, 3, 3)
+
+
+def slerp_np(q0: np.ndarray, q1: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Shortest-path slerp of (..., 4) quaternions; t broadcasts against (..., 1)."""
+    dot = np.sum(q0 * q1, axis=-1, keepdims=True)
+    q1 = np.where(dot < 0, -q1, q1)
+    dot = np.clip(np.abs(dot), 0.0, 1.0)
+    theta = np.arccos(dot)
+    sin_t = np.sin(theta)
+    small = sin_t < 1e-6
+    safe = np.where(small, 1.0, sin_t)
+    w0 = np.where(small, 1 - t, np.sin((1 - t) * theta) / safe)
+    w1 = np.where(small, t, np.sin(t * theta) / safe)
+    q = w0 * q0 + w1 * q1
+    return q / np.linalg.norm(q, axis=-1, keepdims=True)
+
+
+def crop_resample(
+    motion: BvhMotion, fps: float, start_s: float | None = None, end_s: float | None = None
+) -> BvhMotion:
+    """Keep [start_s, end_s] (inclusive, seconds from the file's first frame) at ``fps``.
+
+    If ``fps`` equals the file's rate (within 0.1 %) frames are picked, not interpolated;
+    otherwise local rotations are slerped and translations lerped between source frames.
+    """
+    where = motion.path
+    if not (np.isfinite(fps) and fps > 0):
+        raise UserError(f"{where}: output frame rate must be > 0, got {fps}")
+    if motion.num_frames < 2:
+        raise UserError(f"{where}: the file has {motion.num_frames} frame; a clip needs 2 or more")
+    same_rate = abs(fps - motion.fps) <= FPS_TOLERANCE * fps
+    # at the same rate frame i is at i / fps (a Frame Time of 0.0333333 means 30 fps exactly)
+    src_fps = fps if same_rate else motion.fps
+    length_s = (motion.num_frames - 1) / src_fps
+    t0 = 0.0 if start_s is None else float(start_s)
+    t1 = length_s if end_s is None else min(float(end_s), length_s)
+    if t0 < 0 or t0 >= length_s:
+        raise UserError(f"{where}: crop start {t0} s is outside the clip (0 to {length_s:.3f} s)")
+    if t1 <= t0:
+        raise UserError(f"{where}: crop end {end_s} s is not after the start {t0} s")
+    if same_rate:
+        i0 = math.ceil(t0 * fps - 1e-6)
+        i1 = min(math.floor(t1 * fps + 1e-6), motion.num_frames - 1)
+        sel = slice(i0, i1 + 1)
+        out = replace(
+            motion,
+            local_rot=motion.local_rot[sel].copy(),
+            local_pos=motion.local_pos[sel].copy(),
+            fps=float(fps),
+            start_s=i0 / fps,
+        )
+    else:
+        n = math.floor((t1 - t0) * fps + 1e-6) + 1
+        times = t0 + np.arange(n) / fps
+        x = np.clip(times * src_fps, 0.0, motion.num_frames - 1)
+        lo = np.minimum(np.floor(x).astype(np.int64), motion.num_frames - 2)
+        w = (x - lo)[:, None, None]
+        q = matrix_to_quat_np(motion.local_rot)
+        qi = slerp_np(q[lo], q[lo + 1], w)
+        pos = (1 - w) * motion.local_pos[lo] + w * motion.local_pos[lo + 1]
+        out = replace(
+            motion, local_rot=quat_to_matrix_np(qi), local_pos=pos, fps=float(fps), start_s=t0
+        )
+    if out.num_frames < 2:
+        raise UserError(f"{where}: the crop [{t0}, {t1}] s leaves fewer than 2 frames")
+    return out
+
+
+def load_bvh_motion(
+    path: str | Path,
+    fps: float = 30.0,
+    start_s: float | None = None,
+    end_s: float | None = None,
+) -> BvhMotion:
+    """Read, convert to MuJoCo metres, crop and resample a BVH file."""
+    return crop_resample(to_motion(read_bvh(path)), fps, start_s, end_s)
+
+
+# --------------------------------------------------------------------------------------------
+# Import
+
+
+def import_bvh(
+    path: str | Path,
+    name: str | None = None,
+    fps: float = 30.0,
+    start_s: float | None = None,
+    end_s: float | None = None,
+):
+    """Read an ACCAD-skeleton BVH file and return it retargeted onto the SMPL humanoid."""
+    from polymimic.motion.clip import clip_from_qpos
+    from polymimic.motion.retarget import retarget
+
+    path = Path(path)
+    motion = load_bvh_motion(path, fps=fps, start_s=start_s, end_s=end_s)
+    result = retarget(motion)
+    meta = {
+        "source_file": path.name,
+        "source_sha256": hashlib.sha256(path.read_bytes()).hexdigest(),
+        "source_fps": round(motion.source_fps, 6),
+        "crop_s": [start_s, end_s],
+        "first_frame_s": round(motion.start_s, 6),
+        "resampled": abs(fps - motion.source_fps) > FPS_TOLERANCE * fps,
+        "retarget": result.meta,
+    }
+    clip = clip_from_qpos(name or path.stem, result.qpos, fps, source=path.name, meta=meta)
+    # clip_from_qpos re-grounds the clip; record how far (the fit keeps this near 0)
+    clip.meta["reground_shift_m"] = round(float(clip.qpos[0, 2] - result.qpos[0, 2]), 6)
+    return clip

@@ -1,0 +1,228 @@
+"""Quality figures of retargeted clips, measured against their raw source.
+
+For each shipped clip (data/clips/<name>.npz) the raw BVH named in the dataset spec is read
+again with the same crop and frame rate, levelled and scaled to SMPL size exactly as the
+retargeting does (:func:`polymimic.motion.retarget.scale_source`), and compared frame by frame:
+
+- ``penetration_cm``: deepest point of any body geometry below the floor, over all frames;
+- ``skate_cm_s``: mean horizontal speed of the retargeted foot bodies (L/R ankle and toe) on
+  the frames where the matching SOURCE foot point is planted (within 2 cm of its lowest height
+  and slower than 20 cm/s), pooled over the four points; ``source_skate_cm_s`` is the same
+  figure for the scaled source itself on the same frames;
+- ``plant_height_cm``: mean height of those foot bodies' lowest geometry point on the same
+  frames (0 means planted on the floor; reported, no goal);
+- ``kp_feet_cm`` / ``kp_hands_cm`` / ``kp_head_cm``: mean distance of the keypoint bodies
+  (``humanoid.KEYPOINT_BODIES``) from the scaled source joints they map to;
+- ``max_jump_deg``: largest change between consecutive frames of any hinge angle or of the root
+  orientation.
+
+Goals (:data:`GOALS`): penetration <= 1 cm; skating <= source's own + 1 cm/s; each keypoint
+group <= 5 cm; no jump over 30 degrees.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import mujoco
+import numpy as np
+
+from polymimic import humanoid
+from polymimic.errors import UserError
+from polymimic.motion.clip import Clip, forward_kinematics, load_clip
+
+GOALS = {
+    "penetration_cm": 1.0,  # at most
+    "skate_excess_cm_s": 1.0,  # at most, above the source's own skating
+    "keypoint_cm": 5.0,  # at most, each of feet, hands, head
+    "jump_deg": 30.0,  # at most
+}
+
+# Keypoint body -> source joint it is measured against.
+KEYPOINT_SOURCE = {
+    "L_Ankle": "LeftFoot", "R_Ankle": "RightFoot", "L_Toe": "LeftToeBase",
+    "R_Toe": "RightToeBase", "L_Hand": "LeftHand_End", "R_Hand": "RightHand_End",
+    "Head": "Head",
+}  # fmt: skip
+assert set(KEYPOINT_SOURCE) == set(humanoid.KEYPOINT_BODIES)
+KEYPOINT_GROUPS = {
+    "feet": ("L_Ankle", "R_Ankle", "L_Toe", "R_Toe"),
+    "hands": ("L_Hand", "R_Hand"),
+    "head": ("Head",),
+}
+
+
+def horizontal_speed(points: np.ndarray, fps: float) -> np.ndarray:
+    """(T, ..., 3) positions -> (T, ...) horizontal speed, central differences [m/s]."""
+    vel = np.gradient(points[..., :2], 1.0 / fps, axis=0)
+    return np.linalg.norm(vel, axis=-1)
+
+
+def _quat_step_deg(q: np.ndarray) -> np.ndarray:
+    """Rotation angle between consecutive unit quaternions (T, 4) -> (T-1,) degrees."""
+    dot = np.abs(np.sum(q[1:] * q[:-1], axis=-1)) / (
+        np.linalg.norm(q[1:], axis=-1) * np.linalg.norm(q[:-1], axis=-1)
+    )
+    return np.degrees(2 * np.arccos(np.clip(dot, 0.0, 1.0)))
+
+
+def max_jump(qpos: np.ndarray) -> tuple[float, str, int]:
+    """Largest consecutive-frame change (deg) over hinge angles and root rotation.
+
+    Returns (degrees, what: a hinge name or "root", frame index t of the step t -> t+1).
+    """
+    hinge = np.degrees(np.abs(np.diff(qpos[:, 7:], axis=0)))
+    root = _quat_step_deg(qpos[:, 3:7])
+    if len(root) == 0:
+        return 0.0, "-", 0
+    t_h, j_h = np.unravel_index(np.argmax(hinge), hinge.shape)
+    t_r = int(np.argmax(root))
+    if root[t_r] >= hinge[t_h, j_h]:
+        return float(root[t_r]), "root", t_r
+    return float(hinge[t_h, j_h]), humanoid.JOINT_NAMES[j_h], int(t_h)
+
+
+def check_clip(
+    clip: Clip,
+    scaled=None,
+    model: mujoco.MjModel | None = None,
+) -> dict:
+    """Figures and goal verdicts of one clip; ``scaled`` is its source from
+    :func:`polymimic.motion.retarget.scale_source` (None: only the source-free figures)."""
+    model = model or humanoid.load_model()
+    *_, lowest = forward_kinematics(model, clip.qpos)  # (T, 24) lowest z of each body's geom
+    row: dict = {"name": clip.name, "frames": clip.num_frames}
+    row["penetration_cm"] = round(float(max(0.0, -lowest.min()) * 100), 3)
+    jump, where, t = max_jump(clip.qpos)
+    row["max_jump_deg"] = round(jump, 3)
+    row["max_jump_at"] = f"{where} frame {t}"
+    goals = {
+        "penetration": row["penetration_cm"] <= GOALS["penetration_cm"],
+        "jumps": row["max_jump_deg"] <= GOALS["jump_deg"],
+    }
+    if scaled is not None:
+        if len(scaled.positions) != clip.num_frames:
+            raise UserError(
+                f"{clip.name}: clip has {clip.num_frames} frames but its source gives "
+                f"{len(scaled.positions)}; re-import it (`polymimic motions import`)"
+            )
+        from polymimic.motion.retarget import FOOT_POINTS
+
+        body = [humanoid.BODY_INDEX[b] for b, _ in FOOT_POINTS]
+        src = [scaled.names.index(j) for _, j in FOOT_POINTS]
+        planted = scaled.planted
+        ours = horizontal_speed(clip.body_pos[:, body], clip.fps)
+        theirs = horizontal_speed(scaled.positions[:, src], clip.fps)
+        n = int(planted.sum())
+        skate = float(ours[planted].mean() * 100) if n else 0.0
+        src_skate = float(theirs[planted].mean() * 100) if n else 0.0
+        row["planted_frames"] = n
+        row["skate_cm_s"] = round(skate, 3)
+        row["source_skate_cm_s"] = round(src_skate, 3)
+        row["plant_height_cm"] = round(float(lowest[:, body][planted].mean() * 100), 3) if n else 0
+        errs = {}
+        for group, bodies in KEYPOINT_GROUPS.items():
+            d = [
+                np.linalg.norm(
+                    clip.body_pos[:, humanoid.BODY_INDEX[b]] - scaled.joint(KEYPOINT_SOURCE[b]),
+                    axis=-1,
+                )
+                for b in bodies
+            ]
+            errs[group] = float(np.mean(d) * 100)
+            row[f"kp_{group}_cm"] = round(errs[group], 3)
+        goals["skating"] = skate <= src_skate + GOALS["skate_excess_cm_s"]
+        goals["keypoints"] = all(e <= GOALS["keypoint_cm"] for e in errs.values())
+    row["goals"] = goals
+    row["ok"] = bool(all(goals.values()))
+    return row
+
+
+def source_for(spec_source: Path, fps: float, start_s=None, end_s=None):
+    """The scaled source of a BVH file, read with the same crop and frame rate."""
+    from polymimic.motion.bvh import load_bvh_motion
+    from polymimic.motion.retarget import scale_source
+
+    motion = load_bvh_motion(spec_source, fps=fps, start_s=start_s, end_s=end_s)
+    return scale_source(motion)
+
+
+def check_shipped(names: list[str] | None = None) -> list[dict]:
+    """One row per clip of the dataset spec (or the named ones); every row has "ok"."""
+    from polymimic.dataset import clips_dir, load_spec
+
+    specs, _ = load_spec()
+    known = [s.name for s in specs]
+    if names:
+        unknown = [n for n in names if n not in known]
+        if unknown:
+            raise UserError(
+                f"clip(s) {', '.join(unknown)} not in the dataset spec (known: {', '.join(known)})"
+            )
+        specs = [s for s in specs if s.name in names]
+    model = humanoid.load_model()
+    rows = []
+    for spec in specs:
+        path = clips_dir() / f"{spec.name}.npz"
+        try:
+            clip = load_clip(path)
+        except UserError as e:
+            rows.append({"name": spec.name, "error": str(e), "ok": False})
+            continue
+        scaled = None
+        if spec.source.suffix.lower() == ".bvh":
+            scaled = source_for(spec.source, clip.fps, spec.start_s, spec.end_s)
+        try:
+            rows.append(check_clip(clip, scaled, model))
+        except UserError as e:
+            rows.append({"name": spec.name, "error": str(e), "ok": False})
+    return rows
+
+
+_COLUMNS = (
+    # header, key, format, goal key (a failing verdict gets a '!')
+    ("clip", "name", "{}", None),
+    ("frames", "frames", "{}", None),
+    ("pen cm", "penetration_cm", "{:.2f}", "penetration"),
+    ("skate cm/s", "skate_cm_s", "{:.2f}", "skating"),
+    ("src skate", "source_skate_cm_s", "{:.2f}", None),
+    ("plant h cm", "plant_height_cm", "{:.2f}", None),
+    ("kp feet", "kp_feet_cm", "{:.2f}", "keypoints"),
+    ("kp hands", "kp_hands_cm", "{:.2f}", "keypoints"),
+    ("kp head", "kp_head_cm", "{:.2f}", "keypoints"),
+    ("jump deg", "max_jump_deg", "{:.1f}", "jumps"),
+    ("ok", "ok", "{}", None),
+)
+
+
+def format_table(rows: list[dict]) -> str:
+    """An aligned text table of check rows; a '!' marks a figure that misses its goal."""
+    table = [[h for h, *_ in _COLUMNS]]
+    notes = []
+    for r in rows:
+        if "error" in r:
+            table.append([r["name"]] + ["-"] * (len(_COLUMNS) - 2) + ["False"])
+            notes.append(f"{r['name']}: {r['error']}")
+            continue
+        line = []
+        for _, key, fmt, goal in _COLUMNS:
+            v = r.get(key)
+            text = "-" if v is None else fmt.format(v)
+            if goal is not None and r.get("goals", {}).get(goal) is False:
+                text += "!"
+            line.append(text)
+        table.append(line)
+    widths = [max(len(row[i]) for row in table) for i in range(len(_COLUMNS))]
+    out = []
+    for k, row in enumerate(table):
+        pairs = enumerate(zip(row, widths, strict=True))
+        cells = [c.ljust(w) if i == 0 else c.rjust(w) for i, (c, w) in pairs]
+        out.append("  ".join(cells))
+        if k == 0:
+            out.append("  ".join("-" * w for w in widths))
+    goals = (
+        f"goals: penetration <= {GOALS['penetration_cm']:g} cm, skating <= source + "
+        f"{GOALS['skate_excess_cm_s']:g} cm/s, keypoints <= {GOALS['keypoint_cm']:g} cm, "
+        f"jumps <= {GOALS['jump_deg']:g} deg"
+    )
+    return "\n".join(out + [goals] + notes)

@@ -1,0 +1,121 @@
+"""What the tracking environment needs from a physics backend, and the recorded sim settings.
+
+A backend holds ``num_envs`` independent copies of the humanoid. State (qpos, qvel, ctrl) is
+exposed as live float64 torch views of the simulator's own arrays; body kinematics are float32
+tensors refreshed by every call that moves or recomputes a simulation (``step``, ``forward``,
+``set_state``). Body velocities are world-frame velocities of each body's *origin*, the
+``mj_objectVelocity`` convention the clip files use too.
+
+Divergence (NaN/inf or huge values, or MuJoCo's own instability warnings) never raises out of
+``step``: the backend reports the affected envs, counts them, and the caller puts them back
+into a valid state (the env resets them to their reference).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, fields
+from typing import Protocol, runtime_checkable
+
+import torch
+
+from polymimic import humanoid
+from polymimic.errors import UserError
+
+Tensor = torch.Tensor
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """Physics rate and actuation; stored with every checkpoint (``to_dict``).
+
+    Defaults were chosen by measured stability (see the notes in ``polymimic/sim/cpu.py``):
+    physics at 1/120 s with 4 substeps gives 30 Hz control. ``torque_limit=None`` drops the
+    actuators' force clamp: with MuJoCo's explicit position gain, a clamped (saturated) PD loses
+    its implicit damping and the light distal bodies (hands, wrists, toes) blow up within a
+    second under exploration-like targets at 1/120 s; without the clamp the same targets are
+    stable. Set ``torque_limit=humanoid.TORQUE_LIMIT`` (500 N m) to restore the clamp.
+    """
+
+    timestep: float = humanoid.DEFAULT_TIMESTEP  # s per physics step
+    substeps: int = 4  # physics steps per control step
+    torque_limit: float | None = None  # N m per hinge; None: unclamped PD
+    nthread: int = 0  # simulation threads (0: all CPUs)
+    max_abs_qvel: float = 1.0e3  # |qvel| above this (rad/s or m/s) counts as divergence
+    max_abs_qpos: float = 1.0e4  # |qpos| above this (m or rad) counts as divergence
+
+    def __post_init__(self):
+        if not (0.0 < self.timestep <= 0.05):
+            raise UserError(f"sim timestep must be in (0, 0.05] s, got {self.timestep}")
+        if int(self.substeps) != self.substeps or self.substeps < 1:
+            raise UserError(f"sim substeps must be an integer >= 1, got {self.substeps}")
+        if self.torque_limit is not None and not self.torque_limit > 0:
+            raise UserError(f"torque_limit must be > 0 or None, got {self.torque_limit}")
+        if self.nthread < 0:
+            raise UserError(f"nthread must be >= 0, got {self.nthread}")
+
+    @property
+    def control_dt(self) -> float:
+        return self.timestep * self.substeps
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["control_dt"] = self.control_dt
+        d["control_hz"] = 1.0 / self.control_dt
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> SimConfig:
+        names = {f.name for f in fields(cls)}
+        return cls(**{k: v for k, v in d.items() if k in names})
+
+
+@runtime_checkable
+class SimBackend(Protocol):
+    """N humanoids stepped together. Shapes: N envs, 24 bodies, 69 actuated hinges."""
+
+    config: SimConfig
+    num_envs: int
+    divergence_count: int  # envs reported diverged since construction
+
+    qpos: Tensor  # (N, 76) float64, live view of the simulator state
+    qvel: Tensor  # (N, 75) float64, live view
+    ctrl: Tensor  # (N, 69) float64, live view: PD targets (rad)
+    body_pos: Tensor  # (N, 24, 3) float32, world, body origins
+    body_quat: Tensor  # (N, 24, 4) float32, world, wxyz
+    body_rotmat: Tensor  # (N, 24, 3, 3) float32, world, the same rotations as matrices
+    body_lin_vel: Tensor  # (N, 24, 3) float32, world, at the body origin
+    body_ang_vel: Tensor  # (N, 24, 3) float32, world
+    actuator_force: Tensor  # (N, 69) float32, N m, of the last physics substep
+
+    @property
+    def timestep(self) -> float: ...
+
+    @property
+    def substeps(self) -> int: ...
+
+    @property
+    def control_dt(self) -> float: ...
+
+    def set_state(self, env_ids: Tensor, qpos: Tensor, qvel: Tensor, forward: bool = True) -> None:
+        """Start envs afresh from qpos/qvel (ctrl holds the pose, solver history cleared).
+
+        With ``forward`` their body tensors are recomputed; without, they stay stale until
+        the next ``step``/``forward``."""
+        ...
+
+    def step(self, pd_targets: Tensor) -> Tensor:
+        """Write PD targets (N, 69) and advance one control step; returns a bool (N,) mask of
+        envs that diverged (their state is invalid until the caller sets it)."""
+        ...
+
+    def reset(self, env_ids: Tensor | None = None) -> None:
+        """Reset envs to the model's default state (clears warnings and solver history)."""
+        ...
+
+    def forward(self, env_ids: Tensor | None = None) -> None:
+        """Recompute kinematics and velocities of envs from their current state."""
+        ...
+
+    def info(self) -> dict:
+        """JSON-able description (backend, versions, SimConfig) for checkpoints."""
+        ...

@@ -1,0 +1,187 @@
+"""BVH parser, forward kinematics, axis conversion, crop/resample and bad-input handling."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from polymimic.errors import UserError
+from polymimic.motion.bvh import crop_resample, parse_bvh_text, read_bvh, to_motion
+from polymimic.motion.importer import import_paths
+
+RAW = Path(__file__).resolve().parent.parent / "data" / "raw" / "accad_female1"
+
+# Root OFFSET is deliberately non-zero: it must be ignored. Chest uses BVH's usual
+# Z X Y channel order, Arm uses X Y Z. Values in cm and degrees.
+SMALL = """HIERARCHY
+ROOT Hips
+{
+  OFFSET 50 60 70
+  CHANNELS 6 Xposition Yposition Zposition Zrotation Xrotation Yrotation
+  JOINT Chest
+  {
+    OFFSET 0 10 0
+    CHANNELS 3 Zrotation Xrotation Yrotation
+    JOINT Arm
+    {
+      OFFSET 10 0 0
+      CHANNELS 3 Xrotation Yrotation Zrotation
+      End Site
+      {
+        OFFSET 5 0 0
+      }
+    }
+  }
+}
+MOTION
+Frames: 3
+Frame Time: 0.5
+1 2 3 0 0 0 0 0 0 0 0 0
+0 0 0 0 0 90 0 90 0 0 0 0
+0 0 0 0 0 0 90 90 0 0 90 0
+"""
+
+# Expected world positions, MuJoCo frame (x fwd = file z, y left = file x, z up = file y), m.
+# f0: only the root translation (1, 2, 3) cm -> (0.03, 0.01, 0.02); bones up then left.
+# f1: root Ry(90), chest Rx(90): arm offset Ry Rx (10,0,0) = (0,0,-10) in the file frame.
+# f2: chest Rz(90) Rx(90) (listed Z then X), arm Ry(90): end offset Rz Rx Ry (5,0,0) = (-5,0,0).
+EXPECTED = np.array(
+    [
+        [[0.03, 0.01, 0.02], [0.03, 0.01, 0.12], [0.03, 0.11, 0.12], [0.03, 0.16, 0.12]],
+        [[0.0, 0.0, 0.0], [0.0, 0.0, 0.10], [-0.10, 0.0, 0.10], [-0.15, 0.0, 0.10]],
+        [[0.0, 0.0, 0.0], [0.0, 0.0, 0.10], [0.0, 0.0, 0.20], [0.0, -0.05, 0.20]],
+    ]
+)
+
+
+def test_parse_hierarchy_and_motion():
+    bvh = parse_bvh_text(SMALL, "small.bvh")
+    skel = bvh.skeleton
+    assert skel.names == ["Hips", "Chest", "Arm", "Arm_End"]
+    assert skel.parents.tolist() == [-1, 0, 1, 2]
+    assert skel.channels[2] == ["Xrotation", "Yrotation", "Zrotation"]
+    assert skel.channels[3] == []
+    assert skel.num_channels == 12
+    assert bvh.values.shape == (3, 12)
+    assert bvh.frame_time == 0.5
+    np.testing.assert_allclose(skel.offsets[3], [5, 0, 0])
+
+
+def test_fk_positions_channel_order_and_axes():
+    motion = to_motion(parse_bvh_text(SMALL, "small.bvh"))
+    assert motion.fps == 2.0
+    pos, rot = motion.fk()
+    np.testing.assert_allclose(pos, EXPECTED, atol=1e-12)
+    # a yaw about the file's up axis (y) is a yaw about MuJoCo's z
+    rz90 = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    np.testing.assert_allclose(rot[1, 0], rz90, atol=1e-12)
+    # world rotations stay proper rotations
+    np.testing.assert_allclose(np.linalg.det(rot), 1.0, atol=1e-12)
+
+
+def test_root_offset_is_ignored():
+    other = SMALL.replace("OFFSET 50 60 70", "OFFSET -300 90 301")
+    a = to_motion(parse_bvh_text(SMALL)).fk()[0]
+    b = to_motion(parse_bvh_text(other)).fk()[0]
+    np.testing.assert_array_equal(a, b)
+
+
+def test_accad_file_standing_height():
+    motion = to_motion(read_bvh(RAW / "Female1_A01_Stand.bvh"))
+    pos, _ = motion.fk()
+    z = pos[..., 2]
+    assert motion.names[0] == "Hips" and len(motion.names) == 27  # 22 joints + 5 End Sites
+    assert 0.98 < z[:, 0].mean() < 1.01  # hips
+    assert 1.56 < z[:, motion.index("Head")].mean() < 1.60
+
+
+LINEAR = """HIERARCHY
+ROOT Hips
+{
+  OFFSET 0 0 0
+  CHANNELS 6 Xposition Yposition Zposition Zrotation Xrotation Yrotation
+  End Site
+  {
+    OFFSET 0 0 10
+  }
+}
+MOTION
+Frames: 5
+Frame Time: 0.1
+0 0 0 0 0 0
+10 0 0 0 0 10
+20 0 0 0 0 20
+30 0 0 0 0 30
+40 0 0 0 0 40
+"""
+
+
+def test_resample_slerps_and_lerps():
+    motion = to_motion(parse_bvh_text(LINEAR))
+    up = crop_resample(motion, fps=20.0)
+    assert up.num_frames == 9 and up.fps == 20.0
+    pos, rot = up.fk()
+    # root x (file) is MuJoCo y: 5 cm per output frame
+    np.testing.assert_allclose(pos[:, 0, 1], np.arange(9) * 0.05, atol=1e-12)
+    yaw = np.degrees(np.arctan2(rot[:, 0, 1, 0], rot[:, 0, 0, 0]))
+    np.testing.assert_allclose(yaw, np.arange(9) * 5.0, atol=1e-9)
+
+
+def test_crop_at_source_rate_picks_frames():
+    motion = to_motion(parse_bvh_text(LINEAR))
+    cut = crop_resample(motion, fps=10.0, start_s=0.1, end_s=0.3)
+    assert cut.num_frames == 3 and cut.start_s == pytest.approx(0.1)
+    np.testing.assert_allclose(cut.fk()[0][:, 0, 1], [0.1, 0.2, 0.3], atol=1e-12)
+    with pytest.raises(UserError, match="outside the clip"):
+        crop_resample(motion, fps=10.0, start_s=5.0)
+    with pytest.raises(UserError, match="not after the start"):
+        crop_resample(motion, fps=10.0, start_s=0.2, end_s=0.1)
+
+
+def _cut_lines(text, n):
+    return "\n".join(text.splitlines()[:-n]) + "\n"
+
+
+BAD_CASES = {
+    "truncated": (_cut_lines(SMALL, 1), "truncated"),
+    "fewer_values": (SMALL.replace("0 0 0 0 0 90 0 90 0 0 0 0", "0 0 0 0 0 90 0 90"), "fewer"),
+    "malformed": (SMALL.replace("1 2 3 0", "1 2 3.0.1 0"), "malformed number '3.0.1'"),
+    "no_motion": (SMALL.split("MOTION")[0], "missing MOTION"),
+    "nan": (SMALL.replace("1 2 3 0", "1 nan 3 0"), "NaN"),
+    "zero_frame_time": (SMALL.replace("Frame Time: 0.5", "Frame Time: 0"), "Frame Time"),
+    "negative_frame_time": (SMALL.replace("Frame Time: 0.5", "Frame Time: -0.1"), "Frame Time"),
+    "zero_frames": (SMALL.split("Frames:")[0] + "Frames: 0\nFrame Time: 0.5\n", "zero frames"),
+    "bad_offset": (SMALL.replace("OFFSET 10 0 0", "OFFSET 10 x 0"), "malformed number 'x'"),
+    "cut_hierarchy": ("\n".join(SMALL.splitlines()[:8]), "missing MOTION"),
+    "not_accad": (SMALL, "not the ACCAD skeleton"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD_CASES))
+def test_bad_input_names_file_and_writes_nothing(tmp_path, case):
+    text, needle = BAD_CASES[case]
+    src = tmp_path / "in" / f"{case}.bvh"
+    src.parent.mkdir()
+    src.write_text(text)
+    out = tmp_path / "out"
+    with pytest.raises(UserError) as err:
+        import_paths([src], out)
+    msg = str(err.value)
+    assert msg.startswith(str(src)), msg
+    assert needle in msg, msg
+    assert not out.exists() or not any(out.iterdir())
+
+
+def test_nothing_written_when_any_input_is_bad(tmp_path):
+    """A good ACCAD snippet sorted before a bad file: the import fails and writes no file."""
+    lines = (RAW / "Female1_B03_Walk1.bvh").read_text().splitlines()
+    m = lines.index("MOTION")
+    good = lines[: m + 1] + ["Frames:\t8", lines[m + 2]] + lines[m + 3 : m + 11]
+    src = tmp_path / "in"
+    src.mkdir()
+    (src / "a_good.bvh").write_text("\n".join(good) + "\n")
+    (src / "b_bad.bvh").write_text(BAD_CASES["nan"][0])
+    out = tmp_path / "out"
+    with pytest.raises(UserError, match="b_bad.bvh: NaN"):
+        import_paths([src], out)
+    assert not out.exists() or not any(out.iterdir())

@@ -1,0 +1,79 @@
+"""`polymimic plot RUN...`: training curves from synthetic metrics.csv files as a PNG."""
+
+import csv
+import math
+
+import numpy as np
+import pytest
+
+from polymimic.cli import main
+from polymimic.errors import UserError
+from polymimic.eval.plots import plot_runs, plot_success, read_metrics
+
+
+def write_metrics(run_dir, iterations=12, eval_every=3, seed=0):
+    """A metrics.csv shaped like the trainer's: eval columns only on eval iterations."""
+    rng = np.random.default_rng(seed)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    header = ["iteration", "samples", "wall_s", "reward", "r_gp", "r_gr", "eval_success"]
+    header.append("eval_gt_err")
+    with open(run_dir / "metrics.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=header)
+        w.writeheader()
+        for it in range(1, iterations + 1):
+            row = {
+                "iteration": it,
+                "samples": 512 * it,
+                "wall_s": round(1.7 * it, 2),
+                "reward": 0.2 + 0.05 * it + 0.01 * rng.standard_normal(),
+                "r_gp": 0.3 + 0.04 * it,
+                "r_gr": 0.1 + 0.02 * it,
+                "eval_success": "",
+                "eval_gt_err": "",
+            }
+            if it % eval_every == 0:
+                row["eval_success"] = min(1.0, it / iterations)
+                row["eval_gt_err"] = 0.3 * math.exp(-it / 5)
+            w.writerow(row)
+    return run_dir
+
+
+def read_png(path):
+    import matplotlib.image as mpimg
+
+    return mpimg.imread(str(path))
+
+
+def assert_non_blank(img):
+    assert img.ndim == 3 and img.shape[0] > 100 and img.shape[1] > 100
+    rgb = img[..., :3]
+    assert float(rgb.std()) > 0.02  # lines and text on the white background
+    assert float(rgb.min()) < 0.5  # some dark pixels (axes, text)
+
+
+def test_plot_command_writes_a_non_blank_png(tmp_path, capsys):
+    a = write_metrics(tmp_path / "run_a", seed=0)
+    b = write_metrics(tmp_path / "run_b", iterations=8, eval_every=2, seed=1)
+    out = tmp_path / "plots" / "curves.png"
+    assert main(["plot", str(a), str(b), "--out", str(out), "--x", "samples"]) == 0
+    assert out.is_file() and out.stat().st_size > 1000
+    assert "wrote" in capsys.readouterr().out
+    img = read_png(out)
+    assert_non_blank(img)
+    # panels: eval_success, eval_gt_err, reward, r_gp, r_gr -> 2 rows x 3 columns of 5x3.2 in
+    assert img.shape[1] == 1500 and img.shape[0] == 640
+
+
+def test_plot_functions_and_missing_metrics(tmp_path):
+    run = write_metrics(tmp_path / "run")
+    rows = read_metrics(run)
+    assert len(rows) == 12 and math.isnan(rows[0]["eval_success"])
+    assert rows[2]["eval_success"] == pytest.approx(0.25)
+    out = plot_success({"expert": run}, tmp_path / "success.png", title="walk")
+    assert_non_blank(read_png(out))
+    assert plot_runs([run], tmp_path / "one.png").is_file()
+
+    with pytest.raises(UserError, match="no metrics.csv"):
+        plot_runs([tmp_path / "nowhere"], tmp_path / "x.png")
+    assert main(["plot", str(tmp_path / "nowhere"), "--out", str(tmp_path / "x.png")]) == 2
+    assert not (tmp_path / "x.png").exists()
