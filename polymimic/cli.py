@@ -149,6 +149,9 @@ def build_parser() -> argparse.ArgumentParser:
     from polymimic import cli_train
 
     cli_train.add_commands(sub)
+    from polymimic import cli_viz
+
+    cli_viz.add_commands(sub)
     return p
 
 

@@ -38,6 +38,7 @@ def evaluate_actor(actor, cfg, clips: list[str] | None = None) -> dict:
         mean, _ = actor.act(obs)
         obs, _, _, _, info = env.step(mean)
         gt = info["gt_err"].double()
+        gt = torch.where(torch.isnan(gt), torch.inf, gt)  # a diverged simulation is a failure
         active = step < steps
         err_sum += torch.where(active, gt, 0.0)
         err_max = torch.where(active, torch.maximum(err_max, gt), err_max)

@@ -146,16 +146,24 @@ class _Tokens:
         return value
 
 
-def _parse_joint(tk: _Tokens, skel: BvhSkeleton, name: str, parent: int) -> None:
+@dataclass
+class _Joints:
+    names: list[str]
+    parents: list[int]
+    offsets: list[list[float]]
+    channels: list[list[str]]
+
+
+def _parse_joint(tk: _Tokens, skel: _Joints, name: str, parent: int) -> None:
     idx = len(skel.names)
     if name in skel.names:
         tk.fail(f"joint name '{name}' appears twice", tk.line())
     skel.names.append(name)
-    skel.parents.append(parent)  # type: ignore[attr-defined]
+    skel.parents.append(parent)
     skel.channels.append([])
     tk.expect("{")
     tk.expect("OFFSET")
-    skel.offsets.append([tk.number(f"OFFSET of '{name}'") for _ in range(3)])  # type: ignore
+    skel.offsets.append([tk.number(f"OFFSET of '{name}'") for _ in range(3)])
     while True:
         lineno = tk.line()
         tok = tk.next(f"'}}' closing joint '{name}'")
@@ -197,12 +205,16 @@ def parse_bvh_text(text: str, path: str | Path = "<string>") -> BvhFile:
         tk.fail("missing HIERARCHY section at the start of the file")
     tk.next("HIERARCHY")
     tk.expect("ROOT")
-    skel = BvhSkeleton(names=[], parents=[], offsets=[], channels=[])  # type: ignore[arg-type]
-    _parse_joint(tk, skel, tk.next("root joint name"), -1)
+    joints = _Joints(names=[], parents=[], offsets=[], channels=[])
+    _parse_joint(tk, joints, tk.next("root joint name"), -1)
     if tk.peek() is not None:
         tk.fail(f"unexpected '{tk.peek()}' after the hierarchy (only one ROOT is supported)")
-    skel.parents = np.asarray(skel.parents, dtype=np.int64)
-    skel.offsets = np.asarray(skel.offsets, dtype=np.float64)
+    skel = BvhSkeleton(
+        names=joints.names,
+        parents=np.asarray(joints.parents, dtype=np.int64),
+        offsets=np.asarray(joints.offsets, dtype=np.float64),
+        channels=joints.channels,
+    )
 
     rest = [(i + 1, ln.strip()) for i, ln in enumerate(lines) if i > m_line and ln.strip()]
     frames = _header_value(path, rest, 0, "Frames:")
@@ -233,10 +245,11 @@ def parse_bvh_text(text: str, path: str | Path = "<string>") -> BvhFile:
     for f, (lineno, line) in enumerate(data):
         toks = line.split()
         if len(toks) != n_ch:
-            kind = "fewer" if len(toks) < n_ch else "more"
+            hint = "fewer" if len(toks) < n_ch else "more"
+            hint += " values" + ("; the file may be truncated" if len(toks) < n_ch else "")
             raise UserError(
-                f"{path}: frame {f} has {kind} values ({len(toks)}) than channels ({n_ch}) "
-                f"(line {lineno}); the file may be truncated"
+                f"{path}: frame {f} has {len(toks)} values for {n_ch} channels (line {lineno}): "
+                f"{hint}"
             )
         for c, tok in enumerate(toks):
             if not _NUMBER.match(tok):

@@ -148,7 +148,12 @@ def source_for(spec_source: Path, fps: float, start_s=None, end_s=None):
 
 
 def check_shipped(names: list[str] | None = None) -> list[dict]:
-    """One row per clip of the dataset spec (or the named ones); every row has "ok"."""
+    """One row per clip of the dataset spec (or the named ones); every row has "ok".
+
+    A clip that cannot be checked (not imported, source unreadable, frame count differing from
+    its source) gets a row with "error" and ok False. Sources other than BVH get only the
+    source-free figures (penetration, jumps).
+    """
     from polymimic.dataset import clips_dir, load_spec
 
     specs, _ = load_spec()
@@ -169,10 +174,10 @@ def check_shipped(names: list[str] | None = None) -> list[dict]:
         except UserError as e:
             rows.append({"name": spec.name, "error": str(e), "ok": False})
             continue
-        scaled = None
-        if spec.source.suffix.lower() == ".bvh":
-            scaled = source_for(spec.source, clip.fps, spec.start_s, spec.end_s)
         try:
+            scaled = None
+            if spec.source.suffix.lower() == ".bvh":
+                scaled = source_for(spec.source, clip.fps, spec.start_s, spec.end_s)
             rows.append(check_clip(clip, scaled, model))
         except UserError as e:
             rows.append({"name": spec.name, "error": str(e), "ok": False})
