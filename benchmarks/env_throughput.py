@@ -123,6 +123,7 @@ def main(argv=None) -> None:
     p.add_argument("--action-std", type=float, default=0.0,
                    help="0: uniform in [-1, 1]; > 0: Gaussian of this std")  # fmt: skip
     p.add_argument("--threads", type=int, default=0, help="torch threads (0: torch default)")
+    p.add_argument("--env-threads", type=int, default=1, help="TrackingEnvConfig.torch_threads")
     p.add_argument("--num-future", type=int, default=2)
     p.add_argument("--soak", type=int, default=0, help="run this many random steps, check NaN")
     args = p.parse_args(argv)
@@ -135,9 +136,10 @@ def main(argv=None) -> None:
     print(f"load average at start: {os.getloadavg()[0]:.2f} (other processes share the CPUs)")
     print("command: python " + " ".join([sys.argv[0], *(argv or sys.argv[1:])]))
     library = make_library(args.clip)
-    cfg = TrackingEnvConfig(num_future=args.num_future)
+    cfg = TrackingEnvConfig(num_future=args.num_future, torch_threads=args.env_threads)
     actions_kind = "uniform [-1, 1]" if args.action_std <= 0 else f"N(0, {args.action_std}^2)"
     print(f"clip {library.clip_names[0]}, K = {args.num_future}, actions {actions_kind}, "
+          f"env torch threads {args.env_threads}, "
           f"substeps {cfg.sim.substeps} x {cfg.sim.timestep:.6f} s, obs dim "
           f"{358 + 433 * args.num_future}")  # fmt: skip
     gen = torch.Generator().manual_seed(0)

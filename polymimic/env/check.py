@@ -6,6 +6,7 @@ is set from the clip every step, so gt_err is 0 up to float32 rounding and inter
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -53,9 +54,8 @@ def run_check(clip="walk", agent: str = "zero", seed: int = 0, config=None) -> d
     cfg = config or TrackingEnvConfig()
     if isinstance(cfg, dict):
         cfg = TrackingEnvConfig.from_dict(cfg)
-    cfg.seed = seed
-    cfg.start_prob = 1.0  # start at the clip's first frame
-    cfg.drive = "reference" if agent == "reference" else "policy"
+    drive = "reference" if agent == "reference" else "policy"
+    cfg = dataclasses.replace(cfg, seed=seed, start_prob=1.0, drive=drive)  # start at t = 0
     env = TrackingEnv(library, 1, cfg)
     env.reset(seed=seed)
     gen = torch.Generator().manual_seed(seed)

@@ -173,7 +173,12 @@ class TrackingEnv:
         self.times = torch.zeros(n, dtype=torch.float64)
         self.episode_step = torch.zeros(n, dtype=torch.long)
         self.spawn_offset = torch.zeros(n, 3)
-        self._durations = library.durations.to(torch.float64)
+        # clip durations in float64 (frame counts and fps are exact) so clip ends land on frames
+        if hasattr(library, "num_frames"):
+            frames = torch.as_tensor(library.num_frames).to(torch.float64)
+            self._durations = (frames - 1) / torch.as_tensor(library.fps).to(torch.float64)
+        else:
+            self._durations = torch.as_tensor(library.durations).to(torch.float64)
         self._grid = self._grid_offsets(n, cfg.spawn_spacing)
         self._k = torch.arange(1, self._num_query + 1, dtype=torch.float64) * self.dt
         self._next_ref_dof_pos = torch.zeros(n, humanoid.NUM_DOF)
@@ -206,8 +211,16 @@ class TrackingEnv:
     def step(self, actions) -> tuple[Tensor, Tensor, Tensor, Tensor, dict]:
         """Advance one control step: ``(obs, reward, terminated, truncated, info)``.
 
+        actions: (N, 69) float, finite. obs (N, obs_dim) float32 (the new episode's first
+        observation for envs that ended), reward (N,) float32, terminated/truncated (N,) bool.
         terminated: tracking failure or simulator divergence (do not bootstrap); truncated: the
         clip ended (bootstrap from ``info["final_obs"]``). Ended envs are reset before return.
+
+        info: ``reward_terms`` {gp, gr, rh, jv, jav, energy, total}: floats, unweighted means
+        over envs (total is the weighted reward's mean); ``gt_err``, ``max_body_err`` (N,) m of
+        this step (inf where diverged); ``diverged`` (N,) bool; ``final_obs`` (N, obs_dim), the
+        observation before any reset (rows of diverged envs zeroed); ``clip_ids``, ``times``,
+        ``episode_step`` (N,) of the step just taken (before resets); ``divergence_count`` int.
         """
         with _torch_threads(self.config.torch_threads):
             return self._step(actions)
@@ -238,7 +251,7 @@ class TrackingEnv:
         )  # fmt: skip
         reward = R.total_reward(terms, cfg.reward)
         errs = T.body_pos_errors(sim.pos, ref.body_pos)
-        gt = errs.mean(-1)
+        gt = errs.mean(-1)  # = metrics.gt_err, from the errors computed once
         max_err = errs.amax(-1)
 
         failed = torch.zeros_like(diverged)
@@ -254,7 +267,9 @@ class TrackingEnv:
             reward = torch.where(diverged, torch.zeros_like(reward), reward)
             for v in terms.values():
                 v[diverged] = 0.0
-            gt = torch.where(diverged, torch.full_like(gt, float("nan")), gt)
+            # tracking was lost: report an infinite error (a failed clip for the evaluator)
+            gt = torch.where(diverged, torch.full_like(gt, math.inf), gt)
+            max_err = torch.where(diverged, torch.full_like(max_err, math.inf), max_err)
 
         info = {
             "reward_terms": {k: float(v.mean()) for k, v in terms.items()},

@@ -101,6 +101,11 @@ PRIOR_BODY_WEIGHT: dict[str, float] = {
 }  # fmt: skip
 DEFAULT_PRIOR_BODY_WEIGHT = 1.0
 
+# Extra smoothness of some bodies' hinge angles (times FitWeights.smooth_hinge). Hip flexion is
+# the middle (y) angle of the x-y-z hinge triple, so crouching and lying put the hips near
+# gimbal lock, where small rotations need large, fast changes of the x and z hinges.
+SMOOTH_BODY_WEIGHT: dict[str, float] = {"L_Hip": 3.0, "R_Hip": 3.0}
+
 # The source foot points tested for planting, paired with the SMPL bodies that get pinned.
 FOOT_POINTS: tuple[tuple[str, str], ...] = (
     ("L_Ankle", "LeftFoot"), ("L_Toe", "LeftToeBase"),
@@ -116,7 +121,7 @@ class FitWeights:
     plant_height: float = 20.0
     plant_xy: float = 100.0
     floor: float = 200.0
-    smooth_hinge: float = 0.1
+    smooth_hinge: float = 0.3
     smooth_root_pos: float = 1.0
     smooth_root_rot: float = 0.05
     limit: float = 10.0
@@ -547,7 +552,8 @@ class _Problem:
             [
                 np.full(3, w.smooth_root_pos),
                 np.full(3, w.smooth_root_rot),
-                np.full(humanoid.NUM_DOF, w.smooth_hinge),
+                w.smooth_hinge
+                * np.repeat([SMOOTH_BODY_WEIGHT.get(b, 1.0) for b in humanoid.BODY_NAMES[1:]], 3),
             ]
         )
         self.smooth_w = torch.tensor(smooth, dtype=dt)
@@ -733,10 +739,11 @@ def _fit(scaled, root_rot0, hinge0, glob_rot, fk, w: FitWeights) -> tuple[np.nda
         done = False
         while True:
             damp = lam * (hdiag + 1e-6)
-            L = torch.linalg.cholesky(H + torch.diag_embed(sdiag + damp))
+            # block-Jacobi preconditioner: the inverse of each frame's own block
+            Minv = torch.cholesky_inverse(torch.linalg.cholesky(H + torch.diag_embed(sdiag + damp)))
 
-            def precond(x, L=L):
-                return torch.cholesky_solve(x[..., None], L)[..., 0]
+            def precond(x, Minv=Minv):
+                return (Minv @ x[..., None])[..., 0]
 
             def apply_A(x, damp=damp, H=H):
                 return (H @ x[..., None])[..., 0] + prob.smooth_apply(x) + damp * x

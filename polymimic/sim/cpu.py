@@ -110,7 +110,7 @@ class CpuSim:
         # bound outputs, world body 0 dropped; copied out by the batch after each call
         self._xpos = _torch_view(b.bind("xpos"))[:, 1 : nb + 1]
         self._xquat = _torch_view(b.bind("xquat"))[:, 1 : nb + 1]
-        self._xmat = _torch_view(b.bind("xmat"))[:, 1 : nb + 1].reshape(-1, nb, 3, 3)
+        self._xmat = _torch_view(b.bind("xmat"))[:, 1 : nb + 1].view(-1, nb, 3, 3)  # live
         self._cvel = _torch_view(b.bind("cvel"))[:, 1 : nb + 1]
         self._com = _torch_view(b.bind("subtree_com"))[:, 1]  # the one tree's root: Pelvis
         self._force = _torch_view(b.bind("actuator_force"))
