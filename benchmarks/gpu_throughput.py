@@ -3,7 +3,7 @@
 For each backend and N envs it measures, on the same clip:
 
 * build: constructing the simulator (for warp the first one includes loading or JIT-compiling
-  the kernels: ~40 s the very first time on a machine, then cached in ~/.cache/warp);
+  the kernels: ~45 s the very first time on a machine, then cached in ~/.cache/warp);
 * sim steps/s: ``sim.step(pd_targets)`` alone (PD targets around the reference pose, the state
   restored to the env's reset states before each repeat; the restore is not timed);
 * env steps/s: ``TrackingEnv.step`` with random actions (the full env: reference queries,
@@ -19,7 +19,7 @@ reason below the table instead of stopping the benchmark.
     python benchmarks/gpu_throughput.py --backends warp --sizes 4096 --ppo-iters 5
     python benchmarks/gpu_throughput.py --quick --device cpu  # smoke test without a GPU
 
-Without a CUDA device it stops with a message unless ``--device cpu`` (warp's CPU device, ~10x
+Without a CUDA device it stops with a message unless ``--device cpu`` (warp's CPU device, 4-10x
 slower than the cpu backend: for checking the code path, at tiny sizes) or ``--backends cpu``.
 """
 
@@ -251,17 +251,19 @@ def main(argv=None) -> int:
                   file=sys.stderr)  # fmt: skip
             return 2
         if args.device != "cpu" and not cuda_available():
+            import warp as wp
+
             print(
-                f"error: --device {args.device}: no CUDA device is available here (warp sees "
-                f"{'a' if torch.cuda.is_available() else 'no'} GPU via torch "
-                f"{torch.__version__}; this benchmark is for a machine with an NVIDIA GPU). "
-                "Use --device cpu (with --quick) to smoke-test the warp code path on CPU, or "
-                "--backends cpu.",
+                f"error: --device {args.device}: CUDA is not available here (warp sees "
+                f"{wp.get_cuda_device_count()} CUDA device(s); torch {torch.__version__} "
+                f"cuda available: {torch.cuda.is_available()}). This benchmark needs an NVIDIA "
+                "GPU with its driver and a CUDA build of torch. Use --device cpu (with --quick) "
+                "to smoke-test the warp code path on CPU, or --backends cpu.",
                 file=sys.stderr,
             )
             return 2
         if args.device == "cpu" and max(args.sizes) > 64:
-            print("note: warp on its CPU device is ~10x slower than the cpu backend; large N "
+            print("note: warp on its CPU device is 4-10x slower than the cpu backend; large N "
                   "will take long", file=sys.stderr)  # fmt: skip
 
     for line in machine_info(args.device):

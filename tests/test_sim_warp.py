@@ -1,8 +1,8 @@
 """The MuJoCo Warp backend against the mujoco.batch one: parity, set_state, conventions, divergence.
 
 Runs on warp's CPU device (and on cuda:0 too where one exists). Skipped when mujoco_warp is not
-installed. The first run JIT-compiles warp's kernels for this model (~40 s on the 2-core box);
-later runs load them from warp's kernel cache (~/.cache/warp) and the file takes ~15 s.
+installed. The first run JIT-compiles warp's kernels for this model (~45 s of a 56 s run on
+the 2-core box); later runs load them from warp's kernel cache (~/.cache/warp): ~13 s.
 
 Parity, measured (fp32 MuJoCo Warp vs fp64 MuJoCo, 4 envs standing on the floor and swinging
 their limbs after the demo clip, 50 control steps = 200 physics steps): max |dqpos| 3e-6,
@@ -186,7 +186,7 @@ def test_body_velocities_are_those_of_the_body_origin(sim):
 
 
 def test_divergence_resets_only_that_env_and_is_counted(sim):
-    twin = WarpSim(N, CFG, device=sim.device, cuda_graph=False)  # also: graphs == eager
+    twin = WarpSim(N, CFG, device=sim.device, graphs=False)  # also: graphs == eager
     q, qv = random_states(N, seed=4)
     for s in (sim, twin):
         s.set_state(torch.arange(N), q, qv)

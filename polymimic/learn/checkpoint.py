@@ -80,3 +80,15 @@ def summarize_layout(layout: dict | None) -> str:
     if not layout:
         return "none"
     return ", ".join(f"{k}={v}" for k, v in layout.items() if not isinstance(v, (list, dict)))
+
+
+def slim_checkpoint(src: str | Path, dst: str | Path) -> Path:
+    """A small release copy of a checkpoint: the actor (fp32) and its metadata, no optimiser,
+    critic or RNG state. It evaluates, distils and fine-tunes like the original."""
+    data = load_checkpoint(src)
+    keep = ("kind", "config", "clips", "obs_layout", "sim", "iteration", "samples", "wall_s", "best")
+    payload = {k: data[k] for k in keep if k in data}
+    payload["actor"] = data["actor"]
+    payload["source_checkpoint"] = str(src)
+    # fp32: fp16 weights moved the walk expert from 0.054 to 0.089 m gt_err (closed loop)
+    return save_checkpoint(dst, payload)

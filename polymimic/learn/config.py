@@ -71,13 +71,12 @@ PRESETS: dict[str, dict] = {
         "policy": {"actor_hidden": (512, 256), "critic_hidden": (512, 256), "action_std": 0.1},
         "ppo": {
             "horizon": 16,
-            "epochs": 4,
+            "epochs": 3,
             "minibatches": 4,
-            "actor_lr": 3e-4,
-            "critic_lr": 1e-3,
+            "actor_lr": 1e-4,
+            "critic_lr": 3e-4,
             "max_grad_norm": 1.0,
             "gamma": 0.95,
-            "desired_kl": 0.01,
         },
     },
     "tiny": {

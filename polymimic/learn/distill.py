@@ -256,6 +256,8 @@ class DistillTrainer:
                 "samples_per_s": round(cfg.num_envs * cfg.horizon / (time.perf_counter() - it0), 1),
                 **roll,
                 **stats,
+                "eval_success": "",
+                "eval_gt_err": "",
             }
             if self.iteration % cfg.eval_every == 0 or self.iteration == cfg.max_iterations:
                 ev = self.evaluate()

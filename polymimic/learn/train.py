@@ -302,6 +302,8 @@ class PPOTrainer:
                 "collect_frac": round(t_collect / t_iter, 3),
                 **{k: round(v, 6) for k, v in roll.items()},
                 **{k: round(v, 6) for k, v in stats.items()},
+                "eval_success": "",  # filled on evaluation iterations (fixes the CSV header)
+                "eval_gt_err": "",
             }
             if self.main:
                 if self.iteration % cfg.eval_every == 0 or self.iteration == cfg.max_iterations:

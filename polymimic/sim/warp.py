@@ -27,10 +27,12 @@ Stream ordering on CUDA: warp launches on its own (blocking) stream, which order
 torch's default stream implicitly. If torch runs on another stream, each call makes warp wait
 for it and torch wait for warp (device-side events, no host synchronisation).
 
-Costs measured on the 2-core CPU box (warp's CPU device, 4 envs): the first construction
-JIT-compiles the kernels (~40 s on a loaded box; cached afterwards in warp's kernel cache,
-``~/.cache/warp``); a graph-replayed control step takes ~3.5 ms, ~5x less than launching the
-kernels one by one. CUDA throughput: ``benchmarks/gpu_throughput.py``.
+Costs measured on the (shared, loaded) 2-core CPU box, warp's CPU device: the first
+construction on a machine JIT-compiles the kernels (~45 s; cached afterwards in warp's kernel
+cache, ``~/.cache/warp``, and later constructions take 0.2-2 s); a graph-replayed control step
+of 4 envs takes ~14 ms, ~5x less than launching the kernels one by one; at 8 envs sim.step is
+~6x and TrackingEnv.step ~4x slower than on the cpu backend. CUDA throughput is unmeasured:
+``benchmarks/gpu_throughput.py``.
 """
 
 from __future__ import annotations
@@ -138,9 +140,10 @@ def _no_gc():
 class WarpSim:
     """``num_envs`` humanoids as the worlds of one MuJoCo Warp ``Data`` on ``device``.
 
-    ``nconmax``/``njmax``: contacts / constraint rows allocated per world. ``cuda_graph``:
-    capture and replay graphs (``None``: on wherever they are supported: warp's CPU device, and
-    CUDA devices with memory pools and conditional graph nodes (driver and toolkit >= 12.4)).
+    ``nconmax``/``njmax``: contacts / constraint rows allocated per world. ``graphs``: capture
+    and replay graphs (``None``: wherever they are supported: warp's CPU device, and CUDA
+    devices with memory pools and conditional graph nodes, driver and toolkit >= 12.4); if a
+    capture fails the backend logs it and launches kernels one by one.
     """
 
     def __init__(
@@ -151,7 +154,7 @@ class WarpSim:
         *,
         nconmax: int = DEFAULT_NCONMAX,
         njmax: int = DEFAULT_NJMAX,
-        cuda_graph: bool | None = None,
+        graphs: bool | None = None,
     ):
         if isinstance(num_envs, bool) or int(num_envs) != num_envs or num_envs <= 0:
             raise UserError(f"num_envs must be a positive integer, got {num_envs}")
@@ -194,23 +197,15 @@ class WarpSim:
         self.overflow_count = 0
         self.last_divergence_messages: list[str] = []
         self._graphs: dict[str, object] = {}
-        self.cuda_graph = self._graphs_supported() if cuda_graph is None else bool(cuda_graph)
+        self.graphs = self._graphs_supported() if graphs is None else bool(graphs)
         with self._scope():
             # run every sequence once eagerly: compiles/loads the kernels before any capture
             self._advance()
             self._reset_mask.fill_(True)
             self._reset_kernels()
             self._forward_kernels()
-            if self.cuda_graph:
-                with _no_gc():
-                    for name, fn in (
-                        ("advance", self._advance),
-                        ("reset", self._reset_kernels),
-                        ("forward", self._forward_kernels),
-                    ):
-                        with wp.ScopedCapture(device=self._wp_device) as cap:
-                            fn()
-                        self._graphs[name] = cap.graph
+            if self.graphs:
+                self._capture()
         self.reset()
 
     # ---------------------------------------------------------------- properties
@@ -239,7 +234,7 @@ class WarpSim:
             "precision": "float32",
             "nconmax": self.nconmax,
             "njmax": self.njmax,
-            "cuda_graph": self.cuda_graph,
+            "graphs": self.graphs,
             "integrator": "implicitfast",
             **self.config.to_dict(),
         }
@@ -257,6 +252,24 @@ class WarpSim:
                         "no graph capture, kernels launched one by one")  # fmt: skip
             return False
         return True
+
+    def _capture(self) -> None:
+        wp = self._wp
+        try:
+            with _no_gc():
+                for name, fn in (
+                    ("advance", self._advance),
+                    ("reset", self._reset_kernels),
+                    ("forward", self._forward_kernels),
+                ):
+                    with wp.ScopedCapture(device=self._wp_device) as cap:
+                        fn()
+                    self._graphs[name] = cap.graph
+        except Exception as e:  # a capture failure costs speed, not correctness
+            log.warning("warp: graph capture failed on %s (%s: %s); launching kernels one by "
+                        "one", self.device, type(e).__name__, e)  # fmt: skip
+            self._graphs.clear()
+            self.graphs = False
 
     def _advance(self) -> None:
         """``substeps`` physics steps, then positions and velocities of the new state."""
