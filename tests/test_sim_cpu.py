@@ -61,6 +61,8 @@ def test_sim_config_defaults_and_validation():
     d = cfg.to_dict()
     assert d["control_hz"] == pytest.approx(30.0)
     assert SimConfig.from_dict(d) == cfg
+    with pytest.raises(UserError, match="substep"):
+        SimConfig.from_dict({"substep": 2})
     for bad in (dict(timestep=0.0), dict(substeps=0), dict(substeps=1.5), dict(torque_limit=-1)):
         with pytest.raises(UserError):
             SimConfig(**bad)

@@ -48,6 +48,9 @@ def test_shapes_layout_and_info(library):
     for key in ("gt_err", "max_body_err", "diverged", "final_obs", "clip_ids", "times"):
         assert key in info
     assert env.config.num_future == 2 and TrackingEnv(library, 1, {"num_future": 0}).obs_dim == 358
+    cfg = TrackingEnvConfig(action_mode="residual", sim={"substeps": 8, "timestep": 1 / 240})
+    assert cfg.sim.control_dt == pytest.approx(1 / 30)
+    assert TrackingEnvConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg
 
 
 def test_gt_err_is_zero_after_rsi_and_invariant_to_spawn_shifts(library):
@@ -178,10 +181,15 @@ def test_random_actions_never_produce_nan(library):
     env = TrackingEnv(library, n, TrackingEnvConfig(seed=5))
     env.reset()
     gen = torch.Generator().manual_seed(5)
-    for _ in range(1000):
-        obs, r, term, trunc, info = env.step(torch.rand(n, 69, generator=gen) * 2 - 1)
-        assert torch.isfinite(obs).all() and torch.isfinite(r).all()
-        assert torch.isfinite(info["final_obs"]).all()
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # the checks below are tiny; 2 threads stall on a busy machine
+    try:
+        for _ in range(1000):
+            obs, r, term, trunc, info = env.step(torch.rand(n, 69, generator=gen) * 2 - 1)
+            assert torch.isfinite(obs).all() and torch.isfinite(r).all()
+            assert torch.isfinite(info["final_obs"]).all()
+    finally:
+        torch.set_num_threads(threads)
 
 
 def test_seeded_resets_are_reproducible(library):

@@ -44,7 +44,9 @@ class TrackingEnvConfig:
     """Every environment default lives here. Nested ``sim``/``reward`` accept dicts too."""
 
     num_future: int = 2  # K future target frames in the observation (PM2 single-clip: 2)
-    # "absolute": PD target = action_scale * clip(a, -1, 1)   (PM2: pi * a, offset 0, SMPL)
+    # "absolute": PD target = action_scale * clip(a, -1, 1), as PM2 (pi * a, offset 0 for SMPL's
+    #   +-180 deg limits, sampled actions clamped); not PM3's pi * tanh(a): the policy bounds
+    #   its own mean (tanh or a bounds loss) and the env only clamps.
     # "residual": PD target = reference dof_pos at t + dt + residual_scale * clip(a, -1, 1)
     action_mode: str = "absolute"
     action_scale: float = math.pi  # rad per unit action, absolute mode

@@ -65,7 +65,11 @@ class SimConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> SimConfig:
+        """Inverse of ``to_dict`` (its derived keys are ignored); unknown keys are an error."""
         names = {f.name for f in fields(cls)}
+        unknown = set(d) - names - {"control_dt", "control_hz"}
+        if unknown:
+            raise UserError(f"unknown sim config field(s) {sorted(unknown)}")
         return cls(**{k: v for k, v in d.items() if k in names})
 
 
