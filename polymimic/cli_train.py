@@ -24,7 +24,8 @@ def _cmd_train_expert(args) -> None:
     if args.resume:
         trainer = PPOTrainer(None, run, resume=True, overrides=args.set)
     else:
-        cfg = make_config(args.preset, args.set, clips=tuple(_check_clips([args.clip])))
+        overrides = [*(["env.backend=" + args.backend] if args.backend else []), *args.set]
+        cfg = make_config(args.preset, overrides, clips=tuple(_check_clips([args.clip])))
         if args.seed is not None:
             cfg.seed = args.seed
         trainer = PPOTrainer(cfg, run, kind="expert")
@@ -151,6 +152,7 @@ def add_commands(sub) -> None:
     te.add_argument("--seed", type=int)
     te.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="override a config field, e.g. --set ppo.actor_lr=1e-4")  # fmt: skip
+    te.add_argument("--backend", choices=["cpu", "warp"], help="physics backend (env.backend)")
     te.set_defaults(func=_cmd_train_expert)
 
     for kind, help_ in (

@@ -234,3 +234,20 @@ def test_make_sim_and_device_errors():
     if not cuda_available():
         with pytest.raises(UserError, match="CUDA"):
             make_sim(2, CFG, backend="warp", device="cuda")
+
+
+def test_backend_warp_trains_the_walk_expert_for_a_few_epochs_on_cpu(tmp_path):
+    from polymimic.learn.checkpoint import load_checkpoint
+    from polymimic.learn.config import make_config
+    from polymimic.learn.train import PPOTrainer
+
+    env = {"backend": "warp", "device": "cpu"}
+    cfg = make_config("tiny", ["max_iterations=3"], clips=("walk",), env=env)
+    trainer = PPOTrainer(cfg, tmp_path / "run", show_progress=False)
+    assert type(trainer.env.sim).__name__ == "WarpSim"
+    summary = trainer.train()
+    assert summary["iteration"] == 3
+    data = load_checkpoint(tmp_path / "run" / "checkpoints" / "last.pt")
+    assert (
+        data["sim"]["backend"].startswith("mujoco_warp") and data["sim"]["precision"] == "float32"
+    )

@@ -64,6 +64,8 @@ class TrackingEnvConfig:
     # thread is faster here: the kernels are small, and a second thread that the OS or the
     # simulator's pool preempts stalls every parallel region (2-10x slower on a busy box).
     torch_threads: int = 1
+    backend: str = "cpu"  # physics: "cpu" (mujoco.batch, float64) or "warp" (MuJoCo Warp, fp32)
+    device: str | None = None  # warp only: "cpu" or "cuda:K" (default cuda:<LOCAL_RANK>)
     sim: SimConfig = field(default_factory=SimConfig)
     reward: R.RewardConfig = field(default_factory=R.RewardConfig)
 
@@ -92,6 +94,8 @@ class TrackingEnvConfig:
                 raise UserError(f"{name} must be > 0, got {getattr(self, name)}")
         if self.spawn_spacing < 0 or self.spawn_jitter < 0:
             raise UserError("spawn_spacing and spawn_jitter must be >= 0")
+        if self.backend not in ("cpu", "warp"):
+            raise UserError(f"backend must be 'cpu' or 'warp', got '{self.backend}'")
         if self.torch_threads < 0:
             raise UserError(f"torch_threads must be >= 0, got {self.torch_threads}")
 
@@ -149,9 +153,9 @@ class TrackingEnv:
         self.num_envs = n = int(num_envs)
         self.eval_mode = bool(eval_mode)
         if sim is None:
-            from polymimic.sim.cpu import CpuSim
+            from polymimic.sim.warp import make_sim
 
-            sim = CpuSim(n, cfg.sim)
+            sim = make_sim(n, cfg.sim, backend=cfg.backend, device=cfg.device)
         if sim.num_envs != n:
             raise ValueError(f"sim has {sim.num_envs} envs, env wants {n}")
         self.sim = sim

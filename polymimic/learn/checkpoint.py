@@ -86,7 +86,17 @@ def slim_checkpoint(src: str | Path, dst: str | Path) -> Path:
     """A small release copy of a checkpoint: the actor (fp32) and its metadata, no optimiser,
     critic or RNG state. It evaluates, distils and fine-tunes like the original."""
     data = load_checkpoint(src)
-    keep = ("kind", "config", "clips", "obs_layout", "sim", "iteration", "samples", "wall_s", "best")
+    keep = (
+        "kind",
+        "config",
+        "clips",
+        "obs_layout",
+        "sim",
+        "iteration",
+        "samples",
+        "wall_s",
+        "best",
+    )
     payload = {k: data[k] for k in keep if k in data}
     payload["actor"] = data["actor"]
     payload["source_checkpoint"] = str(src)
