@@ -110,7 +110,7 @@ def quat_tan_norm_axes(q: Tensor) -> Tensor:
     One outer product and one small matmul, instead of ~30 elementwise kernels.
     """
     outer = (q[..., :, None] * q[..., None, :]).reshape(*q.shape[:-1], 16)
-    return (outer @ _C.to(q.dtype)).reshape(*q.shape[:-1], 2, 3)
+    return (outer @ _C.to(q.device, q.dtype)).reshape(*q.shape[:-1], 2, 3)
 
 
 def heading_rotation_inv(root_rotmat: Tensor) -> Tensor:
@@ -152,7 +152,8 @@ def tracking_obs(
     n = body_pos.shape[0]
     root_pos = body_pos[:, 0]
     h_inv_t = heading_rotation_inv(body_rotmat[:, 0]).transpose(1, 2)
-    root_h = root_pos[:, 2:3] - torch.as_tensor(ground_height, dtype=body_pos.dtype).reshape(-1, 1)
+    ground = torch.as_tensor(ground_height, dtype=body_pos.dtype, device=body_pos.device)
+    root_h = root_pos[:, 2:3] - ground.reshape(-1, 1)
     cur_axes = body_rotmat[..., 0::2].transpose(-1, -2)  # (N, 24, 2, 3): x and z axes
     vectors = [
         body_pos[:, 1:] - root_pos[:, None],

@@ -164,31 +164,42 @@ class TrackingEnv:
         self._num_query = max(self.num_future, 1)  # residual actions need the next frame
         self.obs_dim = O.obs_dim(self.num_future)
         self.obs_layout = O.obs_layout(self.num_future)
-        self.generator = torch.Generator().manual_seed(int(cfg.seed))
+        # every tensor of the env lives on the simulator's device (cpu, or cuda:K for warp)
+        self.device = dev = getattr(sim, "torch_device", None) or torch.device("cpu")
+        lib_dev = getattr(library, "device", None)
+        if lib_dev is not None and torch.device(lib_dev) != dev:
+            raise UserError(
+                f"motion library is on {lib_dev} but the simulator on {dev}; build the library "
+                f"with device='{dev}'"
+            )
+        if dev.type == "cpu":
+            self.generator = torch.Generator().manual_seed(int(cfg.seed))
+        else:
+            self.generator = torch.Generator(device=dev).manual_seed(int(cfg.seed))
 
         if eval_clip_ids is None:
             eval_clip_ids = torch.arange(n) % library.num_clips
-        eval_clip_ids = torch.as_tensor(eval_clip_ids, dtype=torch.long).reshape(-1)
+        eval_clip_ids = torch.as_tensor(eval_clip_ids, dtype=torch.long).reshape(-1).to(dev)
         if eval_clip_ids.shape != (n,):
             raise UserError(f"eval_clip_ids needs {n} entries, got {tuple(eval_clip_ids.shape)}")
         if eval_clip_ids.min() < 0 or eval_clip_ids.max() >= library.num_clips:
             raise UserError(f"eval_clip_ids must be in [0, {library.num_clips}), got out of range")
         self.eval_clip_ids = eval_clip_ids
 
-        self.clip_ids = torch.zeros(n, dtype=torch.long)
-        self.times = torch.zeros(n, dtype=torch.float64)
-        self.episode_step = torch.zeros(n, dtype=torch.long)
-        self.spawn_offset = torch.zeros(n, 3)
+        self.clip_ids = torch.zeros(n, dtype=torch.long, device=dev)
+        self.times = torch.zeros(n, dtype=torch.float64, device=dev)
+        self.episode_step = torch.zeros(n, dtype=torch.long, device=dev)
+        self.spawn_offset = torch.zeros(n, 3, device=dev)
         # clip durations in float64 (frame counts and fps are exact) so clip ends land on frames
         if hasattr(library, "num_frames"):
-            frames = torch.as_tensor(library.num_frames).to(torch.float64)
-            self._durations = (frames - 1) / torch.as_tensor(library.fps).to(torch.float64)
+            frames = torch.as_tensor(library.num_frames).to(dev, torch.float64)
+            self._durations = (frames - 1) / torch.as_tensor(library.fps).to(dev, torch.float64)
         else:
-            self._durations = torch.as_tensor(library.durations).to(torch.float64)
-        self._grid = self._grid_offsets(n, cfg.spawn_spacing)
-        self._k = torch.arange(1, self._num_query + 1, dtype=torch.float64) * self.dt
-        self._next_ref_dof_pos = torch.zeros(n, humanoid.NUM_DOF)
-        self._all = torch.arange(n)
+            self._durations = torch.as_tensor(library.durations).to(dev, torch.float64)
+        self._grid = self._grid_offsets(n, cfg.spawn_spacing).to(dev)
+        self._k = torch.arange(1, self._num_query + 1, dtype=torch.float64, device=dev) * self.dt
+        self._next_ref_dof_pos = torch.zeros(n, humanoid.NUM_DOF, device=dev)
+        self._all = torch.arange(n, device=dev)
         self.obs: Tensor | None = None
         self._stale = False
 
@@ -210,7 +221,7 @@ class TrackingEnv:
         with _torch_threads(self.config.torch_threads):
             if seed is not None:
                 self.generator.manual_seed(int(seed))
-            self.obs = torch.zeros(self.num_envs, self.obs_dim)
+            self.obs = torch.zeros(self.num_envs, self.obs_dim, device=self.device)
             self._reset_envs(self._all, self.obs)
         return self.obs
 
@@ -239,7 +250,7 @@ class TrackingEnv:
         if cfg.drive == "policy":
             diverged = self.sim.step(self._pd_targets(a))
         else:
-            diverged = torch.zeros(self.num_envs, dtype=torch.bool)
+            diverged = torch.zeros(self.num_envs, dtype=torch.bool, device=self.device)
         self.times += self.dt
         self.episode_step += 1
         ref, future, time_to = self._query(self.clip_ids, self.times)
@@ -277,8 +288,11 @@ class TrackingEnv:
             gt = torch.where(diverged, torch.full_like(gt, math.inf), gt)
             max_err = torch.where(diverged, torch.full_like(max_err, math.inf), max_err)
 
+        # the per-term means and the total in one host transfer (one sync on a GPU)
+        names = [*terms, "total"]
+        means = torch.stack([*(v.mean().double() for v in terms.values()), reward.mean().double()])
         info = {
-            "reward_terms": {k: float(v.mean()) for k, v in terms.items()},
+            "reward_terms": dict(zip(names, means.tolist(), strict=True)),
             "gt_err": gt,
             "max_body_err": max_err,
             "diverged": diverged,
@@ -287,7 +301,6 @@ class TrackingEnv:
             "episode_step": self.episode_step.clone(),
             "divergence_count": int(self.sim.divergence_count),
         }
-        info["reward_terms"]["total"] = float(reward.mean())
         done = terminated | truncated
         info["final_obs"] = obs
         if done.any():
@@ -341,7 +354,7 @@ class TrackingEnv:
             raise ValueError(f"actions must have shape {shape}, got {tuple(a.shape)}")
         if not a.is_floating_point():
             raise ValueError(f"actions must be floating point, got {a.dtype}")
-        a = a.detach().to(torch.float32)
+        a = a.detach().to(self.device, torch.float32)
         if not torch.isfinite(a).all():
             bad = (~torch.isfinite(a)).any(-1).nonzero().squeeze(-1)[:8].tolist()
             raise ValueError(f"actions hold NaN or inf (envs {bad}...)")
@@ -387,14 +400,15 @@ class TrackingEnv:
             return
         if self.eval_mode:
             clips = self.eval_clip_ids[ids]
-            times = torch.zeros(m, dtype=torch.float64)
+            times = torch.zeros(m, dtype=torch.float64, device=self.device)
         else:
             clips, times = self.library.sample(m, generator=self.generator,
                                                start_prob=cfg.start_prob)  # fmt: skip
             times = times.to(torch.float64)
         offset = self._grid[ids].clone()
         if cfg.spawn_jitter > 0:
-            offset[:, :2] += (torch.rand(m, 2, generator=self.generator) * 2 - 1) * cfg.spawn_jitter
+            jitter = torch.rand(m, 2, generator=self.generator, device=self.device)
+            offset[:, :2] += (jitter * 2 - 1) * cfg.spawn_jitter
         self.spawn_offset[ids] = offset
         self.clip_ids[ids] = clips
         self.times[ids] = times

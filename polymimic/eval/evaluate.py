@@ -28,12 +28,13 @@ def evaluate_actor(actor, cfg, clips: list[str] | None = None) -> dict:
     if clips:
         cfg.clips = tuple(clips)
     env = make_env(cfg, num_envs=len(cfg.clips), eval_mode=True)
-    durations = env.library.durations
+    actor = _on_device(actor, env.device)
+    durations = env.library.durations.to(env.device)
     steps = torch.floor(durations / env.dt + 1e-6).long()
     obs = env.reset()
     n = len(cfg.clips)
-    err_sum = torch.zeros(n, dtype=torch.float64)
-    err_max = torch.zeros(n, dtype=torch.float64)
+    err_sum = torch.zeros(n, dtype=torch.float64, device=env.device)
+    err_max = torch.zeros(n, dtype=torch.float64, device=env.device)
     for step in range(int(steps.max())):
         mean, _ = actor.act(obs)
         obs, _, _, _, info = env.step(mean)
@@ -42,7 +43,8 @@ def evaluate_actor(actor, cfg, clips: list[str] | None = None) -> dict:
         active = step < steps
         err_sum += torch.where(active, gt, 0.0)
         err_max = torch.where(active, torch.maximum(err_max, gt), err_max)
-    gt_err = err_sum / steps.clamp_min(1)
+    gt_err = (err_sum / steps.clamp_min(1)).cpu()  # the summary on the host: one transfer
+    err_max, steps = err_max.cpu(), steps.cpu()
     failed = err_max > FAIL_THRESHOLD
     per_clip = {
         name: {
@@ -59,6 +61,18 @@ def evaluate_actor(actor, cfg, clips: list[str] | None = None) -> dict:
         "failed_clips": [c for i, c in enumerate(cfg.clips) if failed[i]],
         "clips": per_clip,
     }
+
+
+def _on_device(actor, device: torch.device):
+    """actor itself if it is not a module or already on ``device``, else a copy moved there
+    (the caller's actor, e.g. a CPU checkpoint's, stays where it is)."""
+    if not isinstance(actor, torch.nn.Module):
+        return actor
+    tensors = [*actor.parameters(), *actor.buffers()]
+    if not tensors or all(t.device == device for t in tensors):
+        return actor
+    with torch.inference_mode(False):  # ordinary (not inference) tensors for the copy
+        return copy.deepcopy(actor).to(device)
 
 
 def load_actor(checkpoint: str | Path):

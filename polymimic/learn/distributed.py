@@ -26,12 +26,22 @@ def is_main() -> bool:
     return rank() == 0
 
 
-def init_from_env() -> bool:
-    """Join the process group torchrun describes (WORLD_SIZE, RANK, MASTER_ADDR...)."""
+def init_from_env(device: str | torch.device | None = None) -> bool:
+    """Join the process group torchrun describes (WORLD_SIZE, RANK, MASTER_ADDR...).
+
+    ``device``: the learner's device. NCCL when it is a CUDA device (made this process's current
+    device first: ``cuda:K`` as given, bare ``cuda`` as ``cuda:<LOCAL_RANK>``), gloo otherwise
+    (also on a machine with GPUs when the learner runs on the CPU).
+    """
     if int(os.environ.get("WORLD_SIZE", "1")) <= 1 or dist.is_initialized():
         return dist.is_initialized()
-    backend = "nccl" if torch.cuda.is_available() else "gloo"
-    dist.init_process_group(backend=backend)
+    device = torch.device(device) if device is not None else torch.device("cpu")
+    if device.type == "cuda":
+        index = device.index if device.index is not None else int(os.environ.get("LOCAL_RANK", 0))
+        torch.cuda.set_device(index)
+        dist.init_process_group(backend="nccl")
+    else:
+        dist.init_process_group(backend="gloo")
     return True
 
 

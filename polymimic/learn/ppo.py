@@ -61,16 +61,23 @@ def compute_gae(
 
 
 class RolloutBuffer:
-    def __init__(self, horizon: int, num_envs: int, obs_dim: int, act_dim: int):
-        z = lambda *s: torch.zeros(horizon, num_envs, *s)  # noqa: E731
+    def __init__(
+        self,
+        horizon: int,
+        num_envs: int,
+        obs_dim: int,
+        act_dim: int,
+        device: str | torch.device | None = None,
+    ):
+        z = lambda *s: torch.zeros(horizon, num_envs, *s, device=device)  # noqa: E731
         self.obs = z(obs_dim)
         self.actions = z(act_dim)
         self.log_probs = z()
         self.rewards = z()
         self.values = z()
         self.next_values = z()
-        self.terminated = torch.zeros(horizon, num_envs, dtype=torch.bool)
-        self.done = torch.zeros(horizon, num_envs, dtype=torch.bool)
+        self.terminated = torch.zeros(horizon, num_envs, dtype=torch.bool, device=device)
+        self.done = torch.zeros(horizon, num_envs, dtype=torch.bool, device=device)
         self.step = 0
 
     def add(self, obs, actions, log_probs, rewards, values, next_values, terminated, done):
@@ -89,9 +96,12 @@ class RolloutBuffer:
 class PPO:
     def __init__(self, actor: Actor, critic: Critic, cfg: PPOConfig):
         self.actor, self.critic, self.cfg = actor, critic, cfg
+        # the learner's device: the actor's (cpu, or the simulator's cuda:K)
+        self.device = next(actor.parameters()).device
         self.actor_opt = torch.optim.Adam(actor.net.parameters(), lr=cfg.actor_lr)
         self.critic_opt = torch.optim.Adam(critic.net.parameters(), lr=cfg.critic_lr)
-        self.value_norm = ObsNormalizer(1, clip=1e9)  # running stats of the value targets
+        # running stats of the value targets
+        self.value_norm = ObsNormalizer(1, clip=1e9).to(self.device)
         self.params = [*actor.net.parameters(), *critic.net.parameters()]
 
     # critic in "return units"
@@ -122,10 +132,15 @@ class PPO:
         stats = {"actor_loss": 0.0, "value_loss": 0.0, "kl": 0.0, "clip_frac": 0.0}
         count = 0
         for _ in range(cfg.epochs):
-            perm = torch.randperm(n)
+            # cpu: the global generator as always; cuda: the device's generator, no transfer
+            perm = (
+                torch.randperm(n)
+                if self.device.type == "cpu"
+                else torch.randperm(n, device=self.device)
+            )
             for i in range(0, n - mb + 1, mb):
                 idx = perm[i : i + mb]
-                with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
+                with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=cfg.bf16):
                     mean, std = self.actor.act(obs[idx])
                     v = self.critic(obs[idx])
                 mean, v = mean.float(), v.float()

@@ -31,13 +31,30 @@ from polymimic.learn.ppo import PPO, RolloutBuffer
 from polymimic.motion.clip import atomic_write
 
 
+def env_device(cfg: TrainConfig) -> torch.device:
+    """The device the environment (and so the learner) of cfg runs on: cpu for the cpu backend,
+    the resolved warp device (``cuda:<LOCAL_RANK>`` by default) for the warp backend."""
+    from polymimic.env.tracking import TrackingEnvConfig
+
+    env_cfg = TrackingEnvConfig.from_dict({"seed": cfg.seed, **cfg.env})
+    if env_cfg.backend != "warp":
+        return torch.device("cpu")
+    from polymimic.sim.warp import resolve_device
+
+    return torch.device(resolve_device(env_cfg.device))
+
+
 def make_env(cfg: TrainConfig, num_envs: int, eval_mode: bool = False, seed_offset: int = 0):
     from polymimic.env.tracking import TrackingEnv, TrackingEnvConfig
     from polymimic.motion.library import MotionLibrary
 
     env_cfg = TrackingEnvConfig.from_dict({"seed": cfg.seed, **cfg.env})
     env_cfg.seed += seed_offset
-    library = MotionLibrary.from_names(list(cfg.clips))
+    if env_cfg.backend == "warp":  # the library's tensors on the simulator's device
+        env_cfg.device = str(env_device(cfg))
+        library = MotionLibrary.from_names(list(cfg.clips), device=env_cfg.device)
+    else:
+        library = MotionLibrary.from_names(list(cfg.clips))
     return TrackingEnv(library, num_envs=num_envs, config=env_cfg, eval_mode=eval_mode)
 
 
@@ -116,15 +133,17 @@ class PPOTrainer:
         self.kind = kind
         if cfg.threads:
             torch.set_num_threads(cfg.threads)
-        distributed.init_from_env()
+        distributed.init_from_env(env_device(cfg))
         self.main = distributed.is_main()
         rank = distributed.rank()
         torch.manual_seed(cfg.seed + 1000 * rank)
         self.env = make_env(cfg, cfg.num_envs, seed_offset=1000 * rank)
         self.obs_layout = self.env.obs_layout
         obs_dim, act_dim = self.env.obs_dim, self.env.act_dim
-        self.actor = build_actor(cfg, obs_dim, act_dim)
-        self.critic = build_critic(cfg, obs_dim)
+        # built on the CPU (the same initial weights for a given seed on any device), then moved
+        self.device = self.env.device
+        self.actor = build_actor(cfg, obs_dim, act_dim).to(self.device)
+        self.critic = build_critic(cfg, obs_dim).to(self.device)
         self.ppo = PPO(self.actor, self.critic, cfg.ppo)
         self.iteration = 0
         self.samples = 0
@@ -169,23 +188,29 @@ class PPOTrainer:
         self.wall = float(state.get("wall_s", 0.0))
         self.best = json.loads(state["best"]) if state.get("best") else None
         torch.set_rng_state(state["rng"])
+        if self.device.type == "cuda" and "cuda_rng" in state:
+            torch.cuda.set_rng_state(state["cuda_rng"], self.device)
 
     def payload(self) -> dict:
-        return {
+        """The checkpoint's content, every tensor on the CPU (loadable anywhere)."""
+        out = {
             "kind": self.kind,
             "config": config_to_dict(self.cfg),
             "clips": list(self.cfg.clips),
             "obs_layout": self.obs_layout,
             "sim": self.env.sim_info,
-            "actor": self.actor.state_dict(),
-            "critic": self.critic.state_dict(),
-            "ppo": self.ppo.state_dict(),
+            "actor": _to_cpu(self.actor.state_dict()),
+            "critic": _to_cpu(self.critic.state_dict()),
+            "ppo": _to_cpu(self.ppo.state_dict()),
             "iteration": self.iteration,
             "samples": self.samples,
             "wall_s": self.wall,
             "best": json.dumps(self.best) if self.best else "",
             "rng": torch.get_rng_state(),
         }
+        if self.device.type == "cuda":  # actions and minibatches are drawn on the device
+            out["cuda_rng"] = torch.cuda.get_rng_state(self.device)
+        return out
 
     def save(self, name: str = "last.pt") -> Path:
         return save_checkpoint(self.ckpt_dir / name, self.payload())
@@ -210,9 +235,13 @@ class PPOTrainer:
                 if done.any() and "final_obs" in info:
                     boot_values[done] = ppo.value(info["final_obs"][done])
                 buf.add(obs, actions, logp, reward, values, boot_values, terminated, done)
-                ep_stats["reward"] += reward.mean().item()
-                ep_stats["terminated"] += terminated.float().mean().item()
-                ep_stats["truncated"] += truncated.float().mean().item()
+                # one host transfer for the three episode statistics
+                r, te, tr = torch.stack(
+                    [reward.mean(), terminated.float().mean(), truncated.float().mean()]
+                ).tolist()
+                ep_stats["reward"] += r
+                ep_stats["terminated"] += te
+                ep_stats["truncated"] += tr
                 for k, v in info.get("reward_terms", {}).items():
                     term_sums[k] = term_sums.get(k, 0.0) + float(v)
                 obs, values = next_obs, next_values
@@ -271,7 +300,7 @@ class PPOTrainer:
         cfg = self.cfg
         T, N = cfg.ppo.horizon, cfg.num_envs
         world = distributed.world_size()
-        buf = RolloutBuffer(T, N, self.env.obs_dim, self.env.act_dim)
+        buf = RolloutBuffer(T, N, self.env.obs_dim, self.env.act_dim, device=self.device)
         obs = self.env.reset()
         start_wall = self.wall
         t0 = time.perf_counter()
@@ -338,3 +367,14 @@ class PPOTrainer:
             text = json.dumps(summary, indent=2)
             atomic_write(self.run_dir / "summary.json", lambda t: Path(t).write_text(text))
         return summary
+
+
+def _to_cpu(obj):
+    """A (nested) state dict with every tensor copied to the CPU (a no-op for CPU tensors)."""
+    if isinstance(obj, torch.Tensor):
+        return obj.cpu()
+    if isinstance(obj, dict):
+        return {k: _to_cpu(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return type(obj)(_to_cpu(v) for v in obj)
+    return obj

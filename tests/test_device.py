@@ -1,0 +1,81 @@
+"""The env and the PPO learner keep every tensor on the simulator's device.
+
+On the CPU: the warp backend's CPU device trains end to end, and the (unchanged) CPU path is
+deterministic for a seed. The CUDA test runs only where a GPU is lent.
+"""
+
+import pytest
+import torch
+
+from polymimic.learn.checkpoint import load_checkpoint
+from polymimic.learn.config import make_config
+from polymimic.learn.train import PPOTrainer
+from polymimic.sim.warp import cuda_available, warp_available
+
+needs_warp = pytest.mark.skipif(not warp_available(), reason="mujoco_warp is not installed")
+
+
+def _train(tmp_path, name: str, **fields) -> PPOTrainer:
+    cfg = make_config("tiny", clips=("walk",), max_iterations=2, **fields)
+    trainer = PPOTrainer(cfg, tmp_path / name, show_progress=False)
+    summary = trainer.train()
+    assert summary["iteration"] == 2
+    return trainer
+
+
+def _assert_on(trainer: PPOTrainer, device: torch.device) -> None:
+    env = trainer.env
+    assert env.device == device
+    names = ("clip_ids", "times", "episode_step", "spawn_offset", "_durations", "_grid", "_k",
+             "_next_ref_dof_pos", "_all", "eval_clip_ids", "obs")  # fmt: skip
+    for name in names:
+        assert getattr(env, name).device == device, name
+    assert env.library.device == device
+    assert env.generator.device == device
+    for module in (trainer.actor, trainer.critic, trainer.ppo.value_norm):
+        for t in [*module.parameters(), *module.buffers()]:
+            assert t.device == device
+
+
+def _assert_cpu_checkpoint(trainer: PPOTrainer) -> None:
+    data = load_checkpoint(trainer.ckpt_dir / "last.pt")
+    assert data["iteration"] == 2
+    for key in ("actor", "critic"):
+        assert all(v.device.type == "cpu" for v in data[key].values())
+
+
+def test_cpu_backend_is_deterministic(tmp_path):
+    """Same seed, same final weights: the device plumbing leaves the CPU path as it was."""
+    a = _train(tmp_path, "a")
+    b = _train(tmp_path, "b")
+    _assert_on(a, torch.device("cpu"))
+    sa, sb = a.actor.state_dict(), b.actor.state_dict()
+    assert sa.keys() == sb.keys()
+    for k in sa:
+        assert torch.equal(sa[k], sb[k]), k
+    for k, v in a.critic.state_dict().items():
+        assert torch.equal(v, b.critic.state_dict()[k]), k
+    _assert_cpu_checkpoint(a)
+
+
+@needs_warp
+def test_warp_backend_on_cpu_trains(tmp_path):
+    t = _train(tmp_path, "warp_cpu", env={"backend": "warp", "device": "cpu"})
+    _assert_on(t, torch.device("cpu"))
+    _assert_cpu_checkpoint(t)
+    assert t.env.sim_info["device"] == "cpu"
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
+@pytest.mark.skipif(not (warp_available() and cuda_available()), reason="warp sees no CUDA")
+def test_warp_backend_on_cuda_trains(tmp_path):
+    t = _train(tmp_path, "warp_cuda", env={"backend": "warp", "device": "cuda:0"})
+    _assert_on(t, torch.device("cuda:0"))
+    _assert_cpu_checkpoint(t)  # saved on the CPU: loadable anywhere
+    # resume on the device continues from the checkpoint
+    cfg = make_config("tiny", clips=("walk",), max_iterations=2,
+                      env={"backend": "warp", "device": "cuda:0"})  # fmt: skip
+    resumed = PPOTrainer(cfg, t.run_dir, resume=True, show_progress=False,
+                         overrides=["max_iterations=3"])  # fmt: skip
+    assert resumed.train()["iteration"] == 3
+    _assert_on(resumed, torch.device("cuda:0"))
