@@ -30,7 +30,8 @@ def evaluate_actor(actor, cfg, clips: list[str] | None = None) -> dict:
     env = make_env(cfg, num_envs=len(cfg.clips), eval_mode=True)
     actor = _on_device(actor, env.device)
     durations = env.library.durations.to(env.device)
-    steps = torch.floor(durations / env.dt + 1e-6).long()
+    # float32 durations: 229 frames / 30 fps / dt lands at 228.99999, so round before flooring
+    steps = torch.floor(durations.double() / env.dt + 1e-4).long()
     obs = env.reset()
     n = len(cfg.clips)
     err_sum = torch.zeros(n, dtype=torch.float64, device=env.device)
