@@ -7,6 +7,8 @@ from pathlib import Path
 
 from polymimic.errors import UserError
 
+_UNIFIED = Path(__file__).resolve().parent.parent / "models" / "unified" / "policy.pt"
+
 
 def _check_clips(names) -> list[str]:
     from polymimic.dataset import resolve_clip
@@ -134,6 +136,33 @@ def _cmd_pipeline(args) -> None:
     print(f"wall time {result['wall_s']:.0f} s; wrote {', '.join(result['files'])}")
 
 
+def _cmd_demo(args) -> None:
+    """Evaluate the committed unified policy on its clips and render each beside its reference."""
+    import time
+
+    from polymimic.eval.evaluate import evaluate_checkpoint, format_results
+    from polymimic.viz.rollout import render_policy
+
+    ckpt = Path(args.checkpoint)
+    if not ckpt.is_file():
+        raise UserError(f"{ckpt}: no unified policy there (train one: `polymimic pipeline`)")
+    t0 = time.perf_counter()
+    results = evaluate_checkpoint(ckpt)
+    print(format_results(results))
+    print(f"evaluated {len(results['clips'])} clips in {time.perf_counter() - t0:.1f} s")
+    out = Path(args.out)
+    for clip in results["clips"]:
+        info = render_policy(
+            ckpt,
+            clip,
+            out / f"{clip}.mp4",
+            seconds=args.seconds,
+            width=args.width,
+            height=args.height,
+        )
+        print(f"wrote {info['path']} ({info['frames']} frames, gt_err {info['gt_err_mean']:.3f} m)")
+
+
 def _cmd_plot(args) -> None:
     from polymimic.eval.plots import plot_runs
 
@@ -150,8 +179,13 @@ def add_commands(sub) -> None:
     te.add_argument("--run", help="run folder (default runs/expert_<clip>)")
     te.add_argument("--resume", action="store_true", help="continue the run in --run")
     te.add_argument("--seed", type=int)
-    te.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                    help="override a config field, e.g. --set ppo.actor_lr=1e-4")  # fmt: skip
+    te.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a config field, e.g. --set ppo.actor_lr=1e-4",
+    )
     te.add_argument("--backend", choices=["cpu", "warp"], help="physics backend (env.backend)")
     te.set_defaults(func=_cmd_train_expert)
 
@@ -194,6 +228,14 @@ def add_commands(sub) -> None:
     e.add_argument("--out", help="output prefix for .json/.csv (default: beside the checkpoint)")
     e.add_argument("--json", action="store_true")
     e.set_defaults(func=_cmd_eval)
+
+    d = sub.add_parser("demo", help="evaluate the committed unified policy and render each clip")
+    d.add_argument("--checkpoint", default=str(_UNIFIED))
+    d.add_argument("--out", default="demo")
+    d.add_argument("--seconds", type=float, default=3.0, help="video length per clip")
+    d.add_argument("--width", type=int, default=320)
+    d.add_argument("--height", type=int, default=180)
+    d.set_defaults(func=_cmd_demo)
 
     p = sub.add_parser("plot", help="training curves of run folders as PNG")
     p.add_argument("runs", nargs="+", help="run folders (with metrics.csv)")

@@ -24,3 +24,19 @@ def test_committed_expert_reproduces_its_results(path):
 def test_walk_expert_meets_the_goal():
     saved = json.loads((MODELS / "walk" / "eval.json").read_text())
     assert saved["success"] == 1.0 and saved["clips"]["walk"]["gt_err"] <= 0.06
+
+
+UNIFIED = MODELS.parent / "unified" / "policy.pt"
+
+
+@pytest.mark.skipif(not UNIFIED.is_file(), reason="no committed unified policy")
+def test_demo_evaluates_the_unified_policy_and_renders_each_clip(tmp_path, capsys):
+    from polymimic.cli import main
+
+    args = ["demo", "--out", str(tmp_path), "--seconds", "0.2", "--width", "64", "--height", "48"]
+    assert main(args) == 0
+    saved = json.loads((UNIFIED.parent / "eval.json").read_text())
+    out = capsys.readouterr().out
+    for clip, c in saved["clips"].items():
+        assert (tmp_path / f"{clip}.mp4").stat().st_size > 0
+        assert f"{c['gt_err']:.4f}" in out  # the printed table reproduces the committed results
