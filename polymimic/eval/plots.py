@@ -33,6 +33,17 @@ def _series(rows, x: str, y: str):
     return [p[0] for p in pts], [p[1] for p in pts]
 
 
+def _save(fig, out: str | Path) -> Path:
+    import matplotlib.pyplot as plt
+
+    fig.tight_layout()
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=100)
+    plt.close(fig)
+    return out
+
+
 def plot_runs(run_dirs: list[str | Path], out: str | Path, x: str = "iteration") -> Path:
     """One PNG: eval success, eval gt_err, mean reward and each reward term against x."""
     import matplotlib
@@ -59,12 +70,7 @@ def plot_runs(run_dirs: list[str | Path], out: str | Path, x: str = "iteration")
     for ax in list(axes.flat)[len(panels) :]:
         ax.axis("off")
     axes[0, 0].legend(fontsize=8)
-    fig.tight_layout()
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=100)
-    plt.close(fig)
-    return out
+    return _save(fig, out)
 
 
 def plot_success(run_dirs: dict[str, str | Path], out: str | Path, title: str = "") -> Path:
@@ -84,9 +90,4 @@ def plot_success(run_dirs: dict[str, str | Path], out: str | Path, title: str = 
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     ax.set_title(title)
-    fig.tight_layout()
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=100)
-    plt.close(fig)
-    return out
+    return _save(fig, out)

@@ -73,6 +73,24 @@ class SimConfig:
         return cls(**{k: v for k, v in d.items() if k in names})
 
 
+class ConfigRates:
+    """The rate properties both backends derive from their ``config: SimConfig``."""
+
+    config: SimConfig
+
+    @property
+    def timestep(self) -> float:
+        return self.config.timestep
+
+    @property
+    def substeps(self) -> int:
+        return self.config.substeps
+
+    @property
+    def control_dt(self) -> float:
+        return self.config.control_dt
+
+
 @runtime_checkable
 class SimBackend(Protocol):
     """N humanoids stepped together. Shapes: N envs, 24 bodies, 69 actuated hinges."""

@@ -36,7 +36,7 @@ from mujoco.batch import Batch, SimulationError
 
 from polymimic import humanoid
 from polymimic.errors import UserError
-from polymimic.sim.base import SimConfig
+from polymimic.sim.base import ConfigRates, SimConfig
 
 log = logging.getLogger(__name__)
 Tensor = torch.Tensor
@@ -90,7 +90,7 @@ def _torch_view(arr: np.ndarray) -> Tensor:
     return torch.from_numpy(v)
 
 
-class CpuSim:
+class CpuSim(ConfigRates):
     """``num_envs`` humanoids on one persistent ``mujoco.batch.Batch`` (all CPU threads)."""
 
     def __init__(self, num_envs: int, config: SimConfig | None = None):
@@ -129,18 +129,6 @@ class CpuSim:
         self.reset()
 
     # ---------------------------------------------------------------- properties
-    @property
-    def timestep(self) -> float:
-        return self.config.timestep
-
-    @property
-    def substeps(self) -> int:
-        return self.config.substeps
-
-    @property
-    def control_dt(self) -> float:
-        return self.config.control_dt
-
     def info(self) -> dict:
         return {
             "backend": "mujoco.batch.Batch (cpu)",

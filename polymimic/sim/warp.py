@@ -47,7 +47,7 @@ import torch
 
 from polymimic import humanoid
 from polymimic.errors import UserError
-from polymimic.sim.base import SimConfig
+from polymimic.sim.base import ConfigRates, SimConfig
 from polymimic.sim.cpu import _is_round, build_model
 
 log = logging.getLogger(__name__)
@@ -137,7 +137,7 @@ def _no_gc():
             gc.enable()
 
 
-class WarpSim:
+class WarpSim(ConfigRates):
     """``num_envs`` humanoids as the worlds of one MuJoCo Warp ``Data`` on ``device``.
 
     ``nconmax``/``njmax``: contacts / constraint rows allocated per world. ``graphs``: capture
@@ -209,18 +209,6 @@ class WarpSim:
         self.reset()
 
     # ---------------------------------------------------------------- properties
-    @property
-    def timestep(self) -> float:
-        return self.config.timestep
-
-    @property
-    def substeps(self) -> int:
-        return self.config.substeps
-
-    @property
-    def control_dt(self) -> float:
-        return self.config.control_dt
-
     def info(self) -> dict:
         wp, mjw = self._wp, self._mjw
         return {
