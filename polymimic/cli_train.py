@@ -99,6 +99,12 @@ def _cmd_train_distill(args) -> None:
     from polymimic.learn.config import _merge, parse_override
     from polymimic.learn.distill import DISTILL_PRESETS, DistillConfig, DistillTrainer
 
+    if args.resume:
+        if not args.run:
+            raise UserError("--resume needs the --run folder to continue")
+        summary = DistillTrainer(None, Path(args.run), resume=True).train()
+        print(json.dumps(summary, indent=2))
+        return
     clips = _check_clips(args.clips or PAPER_CLIPS)
     if args.preset not in DISTILL_PRESETS:
         raise UserError(f"unknown preset '{args.preset}' (choose from {list(DISTILL_PRESETS)})")
@@ -131,6 +137,7 @@ def _cmd_pipeline(args) -> None:
         experts_dir=args.experts_dir,
         dagger_ratios=ratios,
         seeds=args.seeds,
+        jobs=args.jobs,
     )
     print(Path(args.out, "table1.md").read_text())
     print(f"wall time {result['wall_s']:.0f} s; wrote {', '.join(result['files'])}")
@@ -210,6 +217,7 @@ def add_commands(sub) -> None:
     td.add_argument("--dagger-ratio", type=float, help="share of student-driven envs, in [0, 1]")
     td.add_argument("--preset", default="cpu", help="cpu | paper | smoke")
     td.add_argument("--run")
+    td.add_argument("--resume", action="store_true", help="continue the run in --run")
     td.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     td.set_defaults(func=_cmd_train_distill)
 
@@ -220,6 +228,12 @@ def add_commands(sub) -> None:
     pl.add_argument("--out", default="results")
     pl.add_argument("--runs", default="runs/pipeline")
     pl.add_argument("--experts-dir", default="models/experts")
+    pl.add_argument(
+        "--jobs",
+        type=int,
+        default=1,
+        help="trainings at once, each in its own process with cpu_count/jobs threads",
+    )
     pl.set_defaults(func=_cmd_pipeline)
 
     e = sub.add_parser("eval", help="evaluate a checkpoint: per-clip gt_err and success")

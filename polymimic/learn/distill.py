@@ -22,10 +22,11 @@ from tqdm import tqdm
 
 from polymimic import humanoid
 from polymimic.errors import UserError
+from polymimic.learn import distributed
 from polymimic.learn.checkpoint import load_checkpoint, save_checkpoint
-from polymimic.learn.config import PolicyConfig, TrainConfig, config_to_dict
+from polymimic.learn.config import PolicyConfig, TrainConfig, _merge, config_to_dict
 from polymimic.learn.networks import Actor, gaussian_log_prob
-from polymimic.learn.train import MetricsLog, build_actor, make_env
+from polymimic.learn.train import MetricsLog, _to_cpu, build_actor, make_env
 from polymimic.motion.clip import atomic_write
 
 
@@ -60,10 +61,14 @@ class ExpertBank:
             experts[clip] = actor
         return cls(experts, layout)
 
+    def to(self, device: str | torch.device) -> ExpertBank:
+        self.experts = [e.to(device) for e in self.experts]
+        return self
+
     @torch.no_grad()
     def label(self, obs: torch.Tensor, clip_ids: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Mean action and std of the matching expert for each row (clip_ids index clip_names)."""
-        mean = torch.empty(obs.shape[0], self.experts[0].act_dim)
+        mean = torch.empty(obs.shape[0], self.experts[0].act_dim, device=obs.device)
         std = torch.empty_like(mean)
         for i, expert in enumerate(self.experts):
             rows = (clip_ids == i).nonzero(as_tuple=True)[0]
@@ -88,20 +93,30 @@ class DistillConfig:
     batch_size: int = 4096
     updates_per_iteration: int = 8
     lr: float = 3e-4
+    lr_final_frac: float = 1.0  # linear decay to lr * this by the end of the budget (1: constant)
     max_grad_norm: float = 1.0
     eval_every: int = 25
     save_every: int = 25
     max_minutes: float = 0.0
     seed: int = 0
+    threads: int = 0  # torch threads (0: leave torch's default)
     env: dict = field(default_factory=dict)
     policy: PolicyConfig = field(default_factory=PolicyConfig)
 
     def validate(self) -> None:
         if not 0.0 <= self.dagger_ratio <= 1.0:
             raise UserError(f"dagger_ratio must be in [0, 1], got {self.dagger_ratio}")
+        if not 0.0 < self.lr_final_frac <= 1.0:
+            raise UserError(f"lr_final_frac must be in (0, 1], got {self.lr_final_frac}")
         missing = [c for c in self.clips if c not in self.experts]
         if missing:
             raise UserError(f"no expert given for clip(s): {', '.join(missing)}")
+
+
+def distill_config_from_dict(d: dict) -> DistillConfig:
+    d = dict(d)
+    d["clips"] = tuple(d.get("clips", ()))
+    return _merge(DistillConfig(), d, "distill config")
 
 
 DISTILL_PRESETS: dict[str, dict] = {
@@ -124,31 +139,76 @@ DISTILL_PRESETS: dict[str, dict] = {
 
 
 class DistillTrainer:
-    def __init__(self, cfg: DistillConfig, run_dir: str | Path, show_progress: bool = True):
+    """Rolls out, labels, aggregates and fits; data-parallel under ``torchrun`` like PPOTrainer.
+
+    Each rank owns its environments and its own aggregation dataset; gradients are averaged and
+    normaliser moments merged across ranks; rank 0 evaluates, logs and checkpoints.
+    ``resume=True`` continues from ``checkpoints/last.pt`` (student, optimiser, counters, wall
+    time, best); the aggregation dataset is not checkpointed (gigabytes) and refills from the
+    resumed student's rollouts.
+    """
+
+    def __init__(
+        self,
+        cfg: DistillConfig | None,
+        run_dir: str | Path,
+        show_progress: bool = True,
+        resume: bool = False,
+    ):
+        self.run_dir = Path(run_dir)
+        last = self.run_dir / "checkpoints" / "last.pt"
+        state = None
+        if resume:
+            if not last.exists():
+                raise UserError(f"{last}: nothing to resume (no checkpoint in {self.run_dir})")
+            state = load_checkpoint(last)
+            cfg = distill_config_from_dict(json.loads(state["distill_config"]))
+        elif last.exists():
+            raise UserError(
+                f"{self.run_dir}: run folder has a checkpoint; use --resume or a new --run"
+            )
         cfg.validate()
         self.cfg = cfg
-        self.run_dir = Path(run_dir)
         self.show_progress = show_progress
         self.bank = ExpertBank.from_checkpoints({c: cfg.experts[c] for c in cfg.clips})
-        torch.manual_seed(cfg.seed)
+        if cfg.threads:
+            torch.set_num_threads(cfg.threads)
         self.train_cfg = self._as_train_config()
-        self.env = make_env(self.train_cfg, cfg.num_envs)
+        from polymimic.learn.train import env_device
+
+        distributed.init_from_env(env_device(self.train_cfg))
+        self.main = distributed.is_main()
+        rank = distributed.rank()
+        torch.manual_seed(cfg.seed + 1000 * rank)
+        self.env = make_env(self.train_cfg, cfg.num_envs, seed_offset=1000 * rank)
         if self.env.obs_layout != self.bank.obs_layout:
             raise UserError("expert observation layout differs from the distillation environment's")
+        self.device = self.env.device
+        self.bank.to(self.device)
+        # built on the CPU (the same initial weights for a seed on any device), then moved
         self.student = build_actor(self.train_cfg, self.env.obs_dim, self.env.act_dim)
+        self.student.to(self.device)
         self.opt = torch.optim.Adam(self.student.net.parameters(), lr=cfg.lr)
         d = cfg.dataset_size
-        self.data_obs = torch.zeros(d, self.env.obs_dim)
-        self.data_act = torch.zeros(d, self.env.act_dim)
+        self.data_obs = torch.zeros(d, self.env.obs_dim, device=self.device)
+        self.data_act = torch.zeros(d, self.env.act_dim, device=self.device)
         self.data_n = 0
         self.data_ptr = 0
         self.iteration = 0
         self.samples = 0
+        self.wall = 0.0
         self.best: dict | None = None
+        if state is not None:
+            self._restore(state)
+        distributed.broadcast_module(self.student)
+        if not self.main:
+            return
         self.run_dir.mkdir(parents=True, exist_ok=True)
         text = json.dumps(config_to_dict(cfg), indent=2, default=str)
         atomic_write(self.run_dir / "config.json", lambda t: Path(t).write_text(text))
-        self.metrics = MetricsLog(self.run_dir / "metrics.csv")
+        self.metrics = MetricsLog(
+            self.run_dir / "metrics.csv", self.iteration if state is not None else None
+        )
 
     def _as_train_config(self) -> TrainConfig:
         c = self.cfg
@@ -160,10 +220,21 @@ class DistillTrainer:
             seed=c.seed,
         )
 
+    def _restore(self, state: dict) -> None:
+        if state.get("obs_layout") != self.env.obs_layout:
+            raise UserError("checkpoint observation layout differs from this environment's")
+        self.student.load_state_dict(state["actor"])
+        self.opt.load_state_dict(state["opt"])
+        self.iteration = int(state["iteration"])
+        self.samples = int(state["samples"])
+        self.wall = float(state.get("wall_s", 0.0))
+        self.best = json.loads(state["best"]) if state.get("best") else None
+        torch.set_rng_state(state["rng"])
+
     def _add(self, obs: torch.Tensor, act: torch.Tensor) -> None:
         n = obs.shape[0]
         d = self.data_obs.shape[0]
-        idx = (torch.arange(n) + self.data_ptr) % d
+        idx = (torch.arange(n, device=self.device) + self.data_ptr) % d
         self.data_obs[idx] = obs
         self.data_act[idx] = act
         self.data_ptr = (self.data_ptr + n) % d
@@ -172,12 +243,23 @@ class DistillTrainer:
     def student_share(self) -> float:
         return 0.0 if self.iteration < self.cfg.warmup_iterations else self.cfg.dagger_ratio
 
+    def progress(self) -> float:
+        """Share of the budget used: iterations or wall time, whichever is further."""
+        cfg = self.cfg
+        frac = self.iteration / max(cfg.max_iterations, 1)
+        if cfg.max_minutes:
+            frac = max(frac, self.wall / (cfg.max_minutes * 60))
+        return min(frac, 1.0)
+
+    def current_lr(self) -> float:
+        return self.cfg.lr * (1.0 - (1.0 - self.cfg.lr_final_frac) * self.progress())
+
     @torch.no_grad()
     def collect(self, obs: torch.Tensor) -> tuple[torch.Tensor, dict]:
         n = self.cfg.num_envs
         n_student = int(round(self.student_share() * n))
-        student_env = torch.arange(n) < n_student
-        reward_sum = 0.0
+        student_env = torch.arange(n, device=self.device) < n_student
+        reward_sum = torch.zeros((), device=self.device)
         for _ in range(self.cfg.horizon):
             self.student.normalizer.update(obs)
             label, expert_std = self.bank.label(obs, self.env.clip_ids)
@@ -191,24 +273,35 @@ class DistillTrainer:
             else:
                 action = expert_action
             obs, reward, _, _, _ = self.env.step(action)
-            reward_sum += reward.mean().item()
-        return obs, {"reward": reward_sum / self.cfg.horizon, "student_share": n_student / n}
+            reward_sum += reward.mean()
+        return obs, {
+            "reward": reward_sum.item() / self.cfg.horizon,
+            "student_share": n_student / n,
+        }
 
     def update(self) -> dict:
         cfg = self.cfg
+        lr = self.current_lr()
+        for g in self.opt.param_groups:
+            g["lr"] = lr
+        params = list(self.student.net.parameters())
         losses, mses = [], []
         for _ in range(cfg.updates_per_iteration):
-            idx = torch.randint(0, self.data_n, (min(cfg.batch_size, self.data_n),))
+            idx = torch.randint(
+                0, self.data_n, (min(cfg.batch_size, self.data_n),), device=self.device
+            )
             mean, std = self.student.act(self.data_obs[idx])
             target = self.data_act[idx]
             nll = -gaussian_log_prob(mean, std, target).mean()
             self.opt.zero_grad(set_to_none=True)
             nll.backward()
-            torch.nn.utils.clip_grad_norm_(self.student.net.parameters(), cfg.max_grad_norm)
+            distributed.average_gradients(params)
+            torch.nn.utils.clip_grad_norm_(params, cfg.max_grad_norm)
             self.opt.step()
-            losses.append(nll.item())
-            mses.append((mean - target).pow(2).mean().item())
-        return {"nll": sum(losses) / len(losses), "action_mse": sum(mses) / len(mses)}
+            losses.append(nll.detach())
+            mses.append((mean - target).pow(2).mean().detach())
+        nll, mse = torch.stack(losses).mean().item(), torch.stack(mses).mean().item()
+        return {"nll": nll, "action_mse": mse, "lr": lr}
 
     def evaluate(self) -> dict:
         from polymimic.eval.evaluate import evaluate_actor
@@ -223,81 +316,99 @@ class DistillTrainer:
             "clips": list(self.cfg.clips),
             "obs_layout": self.env.obs_layout,
             "sim": self.env.sim_info,
-            "actor": self.student.state_dict(),
+            "actor": _to_cpu(self.student.state_dict()),
+            "opt": _to_cpu(self.opt.state_dict()),
             "iteration": self.iteration,
             "samples": self.samples,
+            "wall_s": self.wall,
             "best": json.dumps(self.best) if self.best else "",
+            "rng": torch.get_rng_state(),
         }
         return save_checkpoint(self.run_dir / "checkpoints" / name, payload)
 
+    def _log_eval(self, row: dict) -> dict:
+        ev = self.evaluate()
+        row.update(eval_success=ev["success"], eval_gt_err=round(ev["gt_err"], 5))
+        better = self.best is None or (ev["success"], -ev["gt_err"]) > (
+            self.best["success"],
+            -self.best["gt_err"],
+        )
+        if better:
+            self.best = {
+                "iteration": self.iteration,
+                "samples": self.samples,
+                "wall_s": round(self.wall, 1),
+                "success": ev["success"],
+                "gt_err": ev["gt_err"],
+            }
+            self.save("best.pt")
+            text = json.dumps(ev, indent=2)
+            atomic_write(self.run_dir / "eval_best.json", lambda t: Path(t).write_text(text))
+        return ev
+
+    def _stop_reason(self) -> str | None:
+        if self.cfg.max_minutes and self.wall >= self.cfg.max_minutes * 60:
+            return "max_minutes"
+        if self.iteration >= self.cfg.max_iterations:
+            return "max_iterations"
+        return None
+
     def train(self) -> dict:
         cfg = self.cfg
+        world = distributed.world_size()
         obs = self.env.reset()
-        t0 = time.perf_counter()
+        start_wall, t0 = self.wall, time.perf_counter()
         last_eval: dict = {}
         bar = tqdm(
             total=cfg.max_iterations,
+            initial=self.iteration,
             desc=f"distill r={cfg.dagger_ratio:g}",
-            disable=not self.show_progress,
+            disable=not (self.show_progress and self.main),
             dynamic_ncols=True,
         )
-        stop = "max_iterations"
-        while self.iteration < cfg.max_iterations:
+        stop = self._stop_reason()
+        while stop is None:
             it0 = time.perf_counter()
             obs, roll = self.collect(obs)
             stats = self.update()
             self.iteration += 1
-            self.samples += cfg.num_envs * cfg.horizon
-            wall = time.perf_counter() - t0
+            self.samples += cfg.num_envs * cfg.horizon * world
+            self.wall = start_wall + (time.perf_counter() - t0)
             row = {
                 "iteration": self.iteration,
                 "samples": self.samples,
-                "wall_s": round(wall, 2),
-                "samples_per_s": round(cfg.num_envs * cfg.horizon / (time.perf_counter() - it0), 1),
+                "wall_s": round(self.wall, 2),
+                "samples_per_s": round(
+                    cfg.num_envs * cfg.horizon * world / (time.perf_counter() - it0), 1
+                ),
                 **roll,
                 **stats,
                 "eval_success": "",
                 "eval_gt_err": "",
             }
-            if self.iteration % cfg.eval_every == 0 or self.iteration == cfg.max_iterations:
-                ev = self.evaluate()
-                last_eval = ev
-                row.update(eval_success=ev["success"], eval_gt_err=round(ev["gt_err"], 5))
-                better = self.best is None or (ev["success"], -ev["gt_err"]) > (
-                    self.best["success"],
-                    -self.best["gt_err"],
-                )
-                if better:
-                    self.best = {
-                        "iteration": self.iteration,
-                        "success": ev["success"],
-                        "gt_err": ev["gt_err"],
-                    }
-                    self.save("best.pt")
-                    atomic_write(
-                        self.run_dir / "eval_best.json",
-                        lambda t, ev=ev: Path(t).write_text(json.dumps(ev, indent=2)),
-                    )
-            self.metrics.write(row)
-            if self.iteration % cfg.save_every == 0:
-                self.save("last.pt")
+            if self.main:
+                if self.iteration % cfg.eval_every == 0 or self.iteration == cfg.max_iterations:
+                    last_eval = self._log_eval(row)
+                self.metrics.write(row)
+                if self.iteration % cfg.save_every == 0:
+                    self.save("last.pt")
+                stop = self._stop_reason()
+            stop = distributed.broadcast_object(stop)  # wall clocks differ across ranks
             bar.update(1)
             bar.set_postfix(
                 nll=f"{stats['nll']:.2f}", succ=f"{last_eval.get('success', math.nan):.2f}"
             )
-            if cfg.max_minutes and wall > cfg.max_minutes * 60:
-                stop = "max_minutes"
-                break
         bar.close()
-        self.save("last.pt")
         summary = {
             "stop_reason": stop,
             "iteration": self.iteration,
             "samples": self.samples,
+            "wall_s": round(self.wall, 1),
+            "world_size": world,
             "best": self.best,
         }
-        atomic_write(
-            self.run_dir / "summary.json",
-            lambda t: Path(t).write_text(json.dumps(summary, indent=2)),
-        )
+        if self.main:
+            self.save("last.pt")
+            text = json.dumps(summary, indent=2)
+            atomic_write(self.run_dir / "summary.json", lambda t: Path(t).write_text(text))
         return summary

@@ -19,7 +19,7 @@ from pathlib import Path
 
 from polymimic.dataset import PAPER_CLIPS
 from polymimic.errors import UserError
-from polymimic.learn.config import make_config
+from polymimic.learn.config import config_to_dict, make_config
 from polymimic.learn.distill import DISTILL_PRESETS, DistillConfig, DistillTrainer
 from polymimic.learn.train import PPOTrainer
 from polymimic.motion.clip import atomic_write
@@ -42,6 +42,7 @@ class PipelinePreset:
     ppo_preset: str = "cpu"
     ppo_overrides: list[str] = field(default_factory=list)  # finetune and scratch
     finetune_overrides: list[str] = field(default_factory=list)
+    scratch_overrides: list[str] = field(default_factory=list)
 
 
 PIPELINE_PRESETS: dict[str, PipelinePreset] = {
@@ -54,10 +55,18 @@ PIPELINE_PRESETS: dict[str, PipelinePreset] = {
     "cpu": PipelinePreset(
         clips=PAPER_CLIPS,
         expert_preset="cpu",
-        distill={**DISTILL_PRESETS["cpu"], "max_minutes": 30.0},
+        # wall-clock budgets sized for two jobs side by side on a 2-core machine (--jobs 2):
+        # 18 min per distillation and per fine-tune, 36 min (their sum) for the baseline
+        distill={
+            **DISTILL_PRESETS["cpu"],
+            "max_minutes": 18.0,
+            "warmup_iterations": 40,
+            "lr_final_frac": 0.1,
+        },
         ppo_preset="cpu",
-        ppo_overrides=["max_minutes=30.0", "max_samples=0", "stop_on_success=False"],
-        finetune_overrides=["ppo.actor_lr=1e-4"],
+        ppo_overrides=["max_samples=0", "stop_on_success=False"],
+        finetune_overrides=["max_minutes=18.0", "ppo.critic_warmup_iterations=20"],
+        scratch_overrides=["max_minutes=36.0"],
     ),
     "paper": PipelinePreset(
         clips=PAPER_CLIPS,
@@ -83,6 +92,180 @@ def _eval_row(results: dict) -> dict:
     }
 
 
+def _comparable(d):
+    """A config as JSON data without the thread counts (they may differ between invocations)."""
+    if isinstance(d, dict):
+        out = {k: _comparable(v) for k, v in d.items() if k not in ("threads", "nthread")}
+        return {k: v for k, v in out.items() if v != {}}
+    if isinstance(d, list | tuple):
+        return [_comparable(v) for v in d]
+    return d
+
+
+def _run_status(run: Path, cfg) -> str:
+    """'new', 'partial' (resume from last.pt) or 'done' (summary.json); a run folder holding a
+    different configuration is an error, not silently reused."""
+    if (run / "config.json").is_file():
+        stored = json.loads((run / "config.json").read_text())
+        wanted = json.loads(json.dumps(config_to_dict(cfg), default=str))
+        if _comparable(stored) != _comparable(wanted):
+            raise UserError(
+                f"{run}: this run folder was made with a different configuration; "
+                "remove it or choose another --runs folder"
+            )
+    if (run / "summary.json").is_file():
+        return "done"
+    if (run / "checkpoints" / "last.pt").is_file():
+        return "partial"
+    return "new"
+
+
+@dataclass
+class Job:
+    """One training of the pipeline: a distillation, a fine-tune or the scratch baseline."""
+
+    name: str
+    kind: str  # "distill" | "finetune" | "scratch"
+    cfg: object  # DistillConfig or TrainConfig
+    run: Path
+    init: Path | None = None  # finetune: the student checkpoint
+    after: str | None = None  # the job that must finish first
+
+
+def _apply_threads(job: Job, threads: int) -> None:
+    if not threads:
+        return
+    job.cfg.threads = threads
+    job.cfg.env = {**job.cfg.env, "sim": {**job.cfg.env.get("sim", {}), "nthread": threads}}
+
+
+def run_job(job: Job, threads: int = 0, show_progress: bool = False) -> dict:
+    """Train one job, resuming a partial run and skipping a finished one (a worker entry)."""
+    _apply_threads(job, threads)
+    status = _run_status(job.run, job.cfg)
+    if status == "done":
+        return json.loads((job.run / "summary.json").read_text())
+    resume = status == "partial"
+    if job.kind == "distill":
+        trainer = DistillTrainer(
+            None if resume else job.cfg, job.run, show_progress=show_progress, resume=resume
+        )
+    else:
+        trainer = PPOTrainer(
+            None if resume else job.cfg,
+            job.run,
+            resume=resume,
+            init_checkpoint=None if resume else job.init,
+            kind=job.kind,
+            show_progress=show_progress,
+        )
+    return trainer.train()
+
+
+def plan_jobs(
+    pp: PipelinePreset,
+    expert_paths: dict[str, Path],
+    runs_dir: Path,
+    dagger_ratios: tuple[float, ...],
+    seeds: int,
+) -> list[Job]:
+    jobs: list[Job] = []
+    for seed in range(seeds):
+        tag = f"seed{seed}"
+        student_policy = None
+        distill_jobs = []
+        for ratio in dagger_ratios:
+            dcfg = DistillConfig(
+                clips=tuple(pp.clips),
+                experts={c: str(p) for c, p in expert_paths.items()},
+                dagger_ratio=ratio,
+                seed=seed,
+            )
+            for k, v in copy.deepcopy(pp.distill).items():
+                if k == "policy":
+                    for pk, pv in v.items():
+                        setattr(dcfg.policy, pk, pv)
+                else:
+                    setattr(dcfg, k, v)
+            student_policy = dcfg.policy
+            distill_jobs.append(
+                Job(
+                    f"distill_r{ratio:g} {tag}",
+                    "distill",
+                    dcfg,
+                    runs_dir / tag / f"distill_r{ratio:g}",
+                )
+            )
+        # the scratch baseline first: it is the longest and depends on nothing
+        cfg = make_config(
+            pp.ppo_preset,
+            [*pp.ppo_overrides, *pp.scratch_overrides, f"seed={seed}"],
+            clips=tuple(pp.clips),
+        )
+        cfg.env = dict(pp.distill.get("env", cfg.env))
+        cfg.policy = copy.deepcopy(student_policy)  # the students' architecture
+        jobs.append(Job(f"scratch {tag}", "scratch", cfg, runs_dir / tag / "scratch"))
+        jobs += distill_jobs
+        for ratio, dj in zip(dagger_ratios, distill_jobs, strict=True):
+            overrides = [*pp.ppo_overrides, *pp.finetune_overrides, f"seed={seed}"]
+            cfg = make_config(pp.ppo_preset, overrides, clips=tuple(pp.clips))
+            cfg.env = dict(pp.distill.get("env", cfg.env))
+            cfg.policy = copy.deepcopy(student_policy)
+            jobs.append(
+                Job(
+                    f"finetune_r{ratio:g} {tag}",
+                    "finetune",
+                    cfg,
+                    runs_dir / tag / f"finetune_r{ratio:g}",
+                    init=dj.run / "checkpoints" / "best.pt",
+                    after=dj.name,
+                )
+            )
+    return jobs
+
+
+def _run_jobs(jobs: list[Job], workers: int, show_progress: bool) -> None:
+    """Run jobs in dependency order, ``workers`` at a time in separate processes (each with
+    cpu_count // workers threads) or, with one worker, here with progress bars."""
+    if workers <= 1:
+        for job in jobs:
+            print(f"[pipeline] {job.name}: {job.run}", flush=True)
+            run_job(job, show_progress=show_progress)
+        return
+    import multiprocessing
+    import os
+    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+
+    threads = max(1, (os.cpu_count() or 1) // workers)
+    pending, running, finished = list(jobs), {}, set()
+    t0 = time.perf_counter()
+    ctx = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
+        while pending or running:
+            for job in [j for j in pending if j.after is None or j.after in finished]:
+                if len(running) >= workers:
+                    break
+                pending.remove(job)
+                running[pool.submit(run_job, job, threads)] = job
+                print(
+                    f"[pipeline {time.perf_counter() - t0:6.0f} s] start {job.name} "
+                    f"({threads} thread(s)): {job.run}",
+                    flush=True,
+                )
+            done, _ = wait(running, return_when=FIRST_COMPLETED)
+            for fut in done:
+                job = running.pop(fut)
+                summary = fut.result()  # a failed job stops the pipeline with its error
+                finished.add(job.name)
+                best = summary.get("best") or {}
+                print(
+                    f"[pipeline {time.perf_counter() - t0:6.0f} s] done {job.name}: "
+                    f"{summary.get('stop_reason')}, {summary.get('samples')} samples, best "
+                    f"success {best.get('success')} gt_err {best.get('gt_err')}",
+                    flush=True,
+                )
+
+
 def run_pipeline(
     preset: str = "cpu",
     out_dir: str | Path = "results",
@@ -91,7 +274,10 @@ def run_pipeline(
     dagger_ratios: tuple[float, ...] = PAPER_RATIOS,
     seeds: int = 1,
     show_progress: bool = True,
+    jobs: int = 1,
 ) -> dict:
+    """The whole chain. Runs that finished are reused and partial ones resumed, so an
+    interrupted pipeline continues where it stopped; ``jobs`` trains that many at once."""
     from polymimic.eval.evaluate import evaluate_checkpoint
 
     if preset not in PIPELINE_PRESETS:
@@ -103,6 +289,8 @@ def run_pipeline(
             raise UserError(f"DAgger ratio must be in [0, 1], got {r}")
     if seeds < 1:
         raise UserError(f"--seeds must be >= 1, got {seeds}")
+    if jobs < 1:
+        raise UserError(f"--jobs must be >= 1, got {jobs}")
     pp = PIPELINE_PRESETS[preset]
     out_dir, runs_dir, experts_dir = Path(out_dir), Path(runs_dir), Path(experts_dir)
     t_start = time.perf_counter()
@@ -123,48 +311,25 @@ def run_pipeline(
             _eval_row(evaluate_checkpoint(path, clips=[clip]))
         )
 
+    # Stages 2 and 3 and the baseline
+    planned = plan_jobs(pp, expert_paths, runs_dir, dagger_ratios, seeds)
+    _run_jobs(planned, jobs, show_progress)
+    by_name = {j.name: j for j in planned}
     for seed in range(seeds):
         tag = f"seed{seed}"
-        # Stage 2: distillation variants
-        students: dict[float, Path] = {}
-        student_policy = DistillConfig().policy
         for ratio in dagger_ratios:
-            dcfg = DistillConfig(
-                clips=tuple(pp.clips), experts=dict(expert_paths), dagger_ratio=ratio, seed=seed
-            )
-            for k, v in copy.deepcopy(pp.distill).items():
-                if k == "policy":
-                    for pk, pv in v.items():
-                        setattr(dcfg.policy, pk, pv)
-                else:
-                    setattr(dcfg, k, v)
-            student_policy = dcfg.policy
-            run = runs_dir / tag / f"distill_r{ratio:g}"
-            DistillTrainer(dcfg, run, show_progress=show_progress).train()
-            students[ratio] = run / "checkpoints" / "best.pt"
+            run = by_name[f"distill_r{ratio:g} {tag}"].run
             rows.setdefault(f"Stage 2: {variant_name(ratio)}", []).append(
-                _eval_row(evaluate_checkpoint(students[ratio]))
+                _eval_row(evaluate_checkpoint(run / "checkpoints" / "best.pt"))
             )
             curves.setdefault("stage2", {})[f"{variant_name(ratio)} ({tag})"] = run
-        # Stage 3: fine-tune each student, and the scratch baseline
-        for ratio, student in students.items():
-            overrides = [*pp.ppo_overrides, *pp.finetune_overrides, f"seed={seed}"]
-            cfg = make_config(pp.ppo_preset, overrides, clips=tuple(pp.clips))
-            cfg.env = dict(pp.distill.get("env", cfg.env))
-            cfg.policy = copy.deepcopy(student_policy)  # the student's architecture
-            run = runs_dir / tag / f"finetune_r{ratio:g}"
-            PPOTrainer(
-                cfg, run, init_checkpoint=student, kind="finetune", show_progress=show_progress
-            ).train()
+        for ratio in dagger_ratios:
+            run = by_name[f"finetune_r{ratio:g} {tag}"].run
             rows.setdefault(f"Stage 3: {variant_name(ratio)} + PPO", []).append(
                 _eval_row(evaluate_checkpoint(run / "checkpoints" / "best.pt"))
             )
             curves.setdefault("stage3", {})[f"{variant_name(ratio)} + PPO ({tag})"] = run
-        cfg = make_config(pp.ppo_preset, [*pp.ppo_overrides, f"seed={seed}"], clips=tuple(pp.clips))
-        cfg.env = dict(pp.distill.get("env", cfg.env))
-        cfg.policy = copy.deepcopy(student_policy)
-        run = runs_dir / tag / "scratch"
-        PPOTrainer(cfg, run, kind="scratch", show_progress=show_progress).train()
+        run = by_name[f"scratch {tag}"].run
         rows.setdefault("Baseline: Direct PPO w/o BC", []).append(
             _eval_row(evaluate_checkpoint(run / "checkpoints" / "best.pt"))
         )
@@ -176,7 +341,11 @@ def run_pipeline(
         "clips": list(pp.clips),
         "seeds": seeds,
         "dagger_ratios": list(dagger_ratios),
+        "jobs": jobs,
         "wall_s": round(wall, 1),
+        "train_wall_s": {
+            j.name: json.loads((j.run / "summary.json").read_text()).get("wall_s") for j in planned
+        },
     }
     paths = write_table(rows, out_dir, info)
     paths += write_plots(curves, out_dir)

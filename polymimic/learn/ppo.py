@@ -32,6 +32,9 @@ class PPOConfig:
     desired_kl: float | None = None  # adaptive actor lr (rsl-rl style) when set
     normalize_values: bool = True
     bf16: bool = False  # bf16 autocast for the update (AMX on recent x86 CPUs)
+    # updates in which only the critic learns (the actor is held): a fine-tune from a distilled
+    # student starts with a random critic whose advantages would otherwise undo the student
+    critic_warmup_iterations: int = 0
 
 
 def compute_gae(
@@ -103,6 +106,7 @@ class PPO:
         # running stats of the value targets
         self.value_norm = ObsNormalizer(1, clip=1e9).to(self.device)
         self.params = [*actor.net.parameters(), *critic.net.parameters()]
+        self.num_updates = 0
 
     # critic in "return units"
     def value(self, obs: torch.Tensor) -> torch.Tensor:
@@ -127,6 +131,8 @@ class PPO:
             targets = (returns - self.value_norm.mean) / torch.sqrt(self.value_norm.var + 1e-5)
         else:
             targets = returns
+        train_actor = self.num_updates >= cfg.critic_warmup_iterations
+        self.num_updates += 1
         n = obs.shape[0]
         mb = max(n // cfg.minibatches, 1)
         stats = {"actor_loss": 0.0, "value_loss": 0.0, "kl": 0.0, "clip_frac": 0.0}
@@ -162,7 +168,8 @@ class PPO:
                 distributed.average_gradients(self.params)
                 torch.nn.utils.clip_grad_norm_(self.actor.net.parameters(), cfg.max_grad_norm)
                 torch.nn.utils.clip_grad_norm_(self.critic.net.parameters(), cfg.max_grad_norm)
-                self.actor_opt.step()
+                if train_actor:
+                    self.actor_opt.step()
                 self.critic_opt.step()
                 with torch.no_grad():
                     log_ratio = logp - old_logp[idx]
@@ -172,10 +179,10 @@ class PPO:
                 stats["actor_loss"] += actor_loss.item()
                 stats["value_loss"] += value_loss.item()
                 count += 1
-                if cfg.desired_kl is not None:
+                if cfg.desired_kl is not None and train_actor:
                     self._adapt_lr(kl)
         out = {k: v / max(count, 1) for k, v in stats.items()}
-        out["actor_lr"] = self.actor_opt.param_groups[0]["lr"]
+        out["actor_lr"] = self.actor_opt.param_groups[0]["lr"] if train_actor else 0.0
         return out
 
     def _adapt_lr(self, kl: float) -> None:
@@ -192,9 +199,11 @@ class PPO:
             "actor_opt": self.actor_opt.state_dict(),
             "critic_opt": self.critic_opt.state_dict(),
             "value_norm": self.value_norm.state_dict(),
+            "num_updates": torch.tensor(self.num_updates),
         }
 
     def load_state_dict(self, sd: dict) -> None:
         self.actor_opt.load_state_dict(sd["actor_opt"])
         self.critic_opt.load_state_dict(sd["critic_opt"])
         self.value_norm.load_state_dict(sd["value_norm"])
+        self.num_updates = int(sd.get("num_updates", 0))
