@@ -39,7 +39,7 @@ def _cmd_eval(args) -> None:
     from polymimic.eval.evaluate import evaluate_checkpoint, format_results
 
     clips = _check_clips(args.clips) if args.clips else None
-    results = evaluate_checkpoint(args.checkpoint, clips=clips)
+    results = evaluate_checkpoint(args.checkpoint, clips=clips, backend=args.backend)
     out = Path(args.out) if args.out else Path(args.checkpoint).with_suffix(".eval")
     from polymimic.eval.evaluate import write_results
 
@@ -102,7 +102,7 @@ def _cmd_train_distill(args) -> None:
     if args.resume:
         if not args.run:
             raise UserError("--resume needs the --run folder to continue")
-        summary = DistillTrainer(None, Path(args.run), resume=True).train()
+        summary = DistillTrainer(None, Path(args.run), resume=True, overrides=args.set).train()
         print(json.dumps(summary, indent=2))
         return
     clips = _check_clips(args.clips or PAPER_CLIPS)
@@ -241,6 +241,11 @@ def add_commands(sub) -> None:
     e.add_argument("--clips", nargs="*", help="clip names (default: the checkpoint's clips)")
     e.add_argument("--out", help="output prefix for .json/.csv (default: beside the checkpoint)")
     e.add_argument("--json", action="store_true")
+    e.add_argument(
+        "--backend",
+        choices=["cpu", "warp"],
+        help="physics to evaluate on (default: the checkpoint's; cpu runs anywhere)",
+    )
     e.set_defaults(func=_cmd_eval)
 
     d = sub.add_parser("demo", help="evaluate the committed unified policy and render each clip")

@@ -7,6 +7,7 @@ deterministic for a seed. The CUDA test runs only where a GPU is lent.
 import pytest
 import torch
 
+from polymimic.errors import UserError
 from polymimic.learn.checkpoint import load_checkpoint
 from polymimic.learn.config import make_config
 from polymimic.learn.train import PPOTrainer
@@ -79,3 +80,47 @@ def test_warp_backend_on_cuda_trains(tmp_path):
                          overrides=["max_iterations=3"])  # fmt: skip
     assert resumed.train()["iteration"] == 3
     _assert_on(resumed, torch.device("cuda:0"))
+
+
+def test_gpu_trained_checkpoint_evaluates_and_plays_on_cpu(tmp_path):
+    """A checkpoint trained on warp/CUDA: `eval --backend cpu` and the one-env tools run it here."""
+    from polymimic.eval.evaluate import evaluate_checkpoint
+    from polymimic.viz.rollout import load_policy
+
+    t = _train(tmp_path, "cpu")
+    path = t.ckpt_dir / "last.pt"
+    data = torch.load(path, weights_only=True)
+    cfg = load_checkpoint(path)["config"]
+    cfg["env"] = {**cfg["env"], "backend": "warp", "device": "cuda:7"}
+    data["config"] = cfg if isinstance(data["config"], dict) else __import__("json").dumps(cfg)
+    gpu_path = tmp_path / "gpu.pt"
+    torch.save(data, gpu_path)
+    on_cpu = evaluate_checkpoint(gpu_path, backend="cpu")
+    reference = evaluate_checkpoint(path)
+    assert on_cpu["clips"] == reference["clips"]
+    if not torch.cuda.is_available():
+        with pytest.raises(UserError):  # the trained-on device is not here: a clear error
+            evaluate_checkpoint(gpu_path)
+    env_cfg = load_policy(gpu_path).env_config()
+    assert env_cfg.backend == "cpu" and env_cfg.device is None
+
+
+@needs_warp
+def test_distillation_on_the_warp_backend_keeps_tensors_on_its_device(tmp_path):
+    from polymimic.learn.config import _merge
+    from polymimic.learn.distill import DISTILL_PRESETS, DistillConfig, DistillTrainer
+
+    experts = {}
+    for clip in ("walk", "swing"):
+        PPOTrainer(make_config("tiny", clips=(clip,)), tmp_path / clip, show_progress=False).train()
+        experts[clip] = str(tmp_path / clip / "checkpoints" / "best.pt")
+    cfg = _merge(DistillConfig(), DISTILL_PRESETS["smoke"], "smoke")
+    cfg.clips, cfg.experts, cfg.dagger_ratio = ("walk", "swing"), experts, 0.5
+    cfg.env = {**cfg.env, "backend": "warp", "device": "cpu"}
+    trainer = DistillTrainer(cfg, tmp_path / "d", show_progress=False)
+    assert trainer.train()["iteration"] == 2
+    assert trainer.env.sim_info["backend"].startswith("mujoco_warp")
+    for t in [*trainer.student.parameters(), *trainer.student.buffers(), trainer.data_obs]:
+        assert t.device == trainer.device
+    data = load_checkpoint(tmp_path / "d" / "checkpoints" / "last.pt")
+    assert all(v.device.type == "cpu" for v in data["actor"].values())

@@ -115,3 +115,51 @@ def test_pipeline_rejects_bad_ratio(tmp_path):
         main(["pipeline", "--preset", "smoke", "--dagger-ratios", "0,2", "--out", str(tmp_path)])
         == 2
     )
+
+
+def test_distill_resume_continues_the_run(tmp_path, experts):
+    cfg = _smoke_cfg(experts, 0.5)
+    run = tmp_path / "d"
+    DistillTrainer(cfg, run, show_progress=False).train()
+    with pytest.raises(UserError, match="--resume"):
+        DistillTrainer(cfg, run, show_progress=False)
+    trainer = DistillTrainer(
+        None, run, show_progress=False, resume=True, overrides=["max_iterations=4"]
+    )
+    assert trainer.iteration == 2 and trainer.samples == 2 * 8 * 4
+    summary = trainer.train()
+    assert summary["iteration"] == 4 and summary["samples"] == 4 * 8 * 4
+    rows = list(csv.DictReader(open(run / "metrics.csv")))
+    assert [int(r["iteration"]) for r in rows] == [1, 2, 3, 4]
+
+
+def test_distill_lr_decays_linearly_over_the_budget(tmp_path, experts):
+    cfg = _smoke_cfg(experts, 0.5)
+    cfg.lr, cfg.lr_final_frac, cfg.max_iterations = 1e-3, 0.1, 4
+    trainer = DistillTrainer(cfg, tmp_path / "d", show_progress=False)
+    trainer.train()
+    rows = list(csv.DictReader(open(tmp_path / "d" / "metrics.csv")))
+    # the lr of each update is set from the progress before it: 0, 1/4, 2/4, 3/4
+    assert [float(r["lr"]) for r in rows] == pytest.approx([1e-3, 7.75e-4, 5.5e-4, 3.25e-4])
+
+
+def test_pipeline_reuses_finished_runs_and_refuses_a_changed_config(tmp_path, experts):
+    from polymimic.learn.pipeline import PIPELINE_PRESETS, Job, run_job
+
+    pp = PIPELINE_PRESETS["smoke"]
+    cfg = make_config(pp.ppo_preset, clips=("walk",))
+    job = Job("scratch", "scratch", cfg, tmp_path / "scratch")
+    first = run_job(job)
+    mtime = (tmp_path / "scratch" / "checkpoints" / "last.pt").stat().st_mtime_ns
+    assert run_job(job, threads=1) == first  # reused (thread counts do not matter)
+    assert (tmp_path / "scratch" / "checkpoints" / "last.pt").stat().st_mtime_ns == mtime
+    changed = Job(
+        "scratch", "scratch", make_config(pp.ppo_preset, ["seed=3"], clips=("walk",)), job.run
+    )
+    with pytest.raises(UserError, match="different configuration"):
+        run_job(changed)
+    # a partial run (checkpoint, no summary) is resumed, not refused or restarted
+    (tmp_path / "scratch" / "summary.json").unlink()
+    resumed = run_job(job)
+    assert resumed["iteration"] == first["iteration"] and resumed["samples"] == first["samples"]
+    assert (tmp_path / "scratch" / "summary.json").is_file()

@@ -81,3 +81,31 @@ def test_ppo_update_improves_a_bandit():
         ppo.update(buf)
     final = actor.act(obs)[0].mean().item()
     assert math.isclose(final, 0.5, abs_tol=0.15), final
+
+
+def test_critic_warmup_holds_the_actor():
+    import torch
+
+    from polymimic.learn.networks import Actor, Critic
+    from polymimic.learn.ppo import PPO, PPOConfig, RolloutBuffer
+
+    torch.manual_seed(0)
+    actor, critic = Actor(6, 2, (16,), "relu", 0.1, 0.01), Critic(6, (16,), "relu")
+    ppo = PPO(
+        actor, critic, PPOConfig(horizon=4, epochs=1, minibatches=1, critic_warmup_iterations=1)
+    )
+    buf = RolloutBuffer(4, 8, 6, 2)
+    buf.obs.normal_()
+    buf.actions.normal_()
+    buf.rewards.normal_()
+    snapshot = lambda m: [p.detach().clone() for p in m.net.parameters()]  # noqa: E731
+    a0, c0 = snapshot(actor), snapshot(critic)
+    ppo.update(buf)
+    assert all(torch.equal(x, y) for x, y in zip(a0, snapshot(actor), strict=True))
+    assert not all(torch.equal(x, y) for x, y in zip(c0, snapshot(critic), strict=True))
+    ppo.update(buf)
+    assert not all(torch.equal(x, y) for x, y in zip(a0, snapshot(actor), strict=True))
+    assert PPO(actor, critic, ppo.cfg).num_updates == 0
+    fresh = PPO(actor, critic, ppo.cfg)
+    fresh.load_state_dict(ppo.state_dict())
+    assert fresh.num_updates == 2  # the warm-up is not repeated on resume

@@ -99,8 +99,16 @@ def load_actor(checkpoint: str | Path):
     return actor, cfg, data
 
 
-def evaluate_checkpoint(checkpoint: str | Path, clips: list[str] | None = None) -> dict:
+def evaluate_checkpoint(
+    checkpoint: str | Path, clips: list[str] | None = None, backend: str | None = None
+) -> dict:
+    """The shared evaluation of a checkpoint. ``backend``: the physics to evaluate on ("cpu"
+    or "warp"; default: the one it trained on), e.g. "cpu" for a CUDA-trained policy on a
+    machine without a GPU."""
     actor, cfg, data = load_actor(checkpoint)
+    if backend is not None and backend != cfg.env.get("backend", "cpu"):
+        env = {k: v for k, v in cfg.env.items() if k != "device"}
+        cfg.env = {**env, "backend": backend}
     results = evaluate_actor(actor, cfg, clips)
     results["checkpoint"] = str(checkpoint)
     results["kind"] = data.get("kind", "")

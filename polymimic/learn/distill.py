@@ -24,9 +24,9 @@ from polymimic import humanoid
 from polymimic.errors import UserError
 from polymimic.learn import distributed
 from polymimic.learn.checkpoint import load_checkpoint, save_checkpoint
-from polymimic.learn.config import PolicyConfig, TrainConfig, _merge, config_to_dict
+from polymimic.learn.config import PolicyConfig, TrainConfig, _merge, config_to_dict, parse_override
 from polymimic.learn.networks import Actor, gaussian_log_prob
-from polymimic.learn.train import MetricsLog, _to_cpu, build_actor, make_env
+from polymimic.learn.train import MetricsLog, _to_cpu, build_actor, env_device, make_env
 from polymimic.motion.clip import atomic_write
 
 
@@ -154,6 +154,7 @@ class DistillTrainer:
         run_dir: str | Path,
         show_progress: bool = True,
         resume: bool = False,
+        overrides: list[str] | None = None,
     ):
         self.run_dir = Path(run_dir)
         last = self.run_dir / "checkpoints" / "last.pt"
@@ -163,6 +164,8 @@ class DistillTrainer:
                 raise UserError(f"{last}: nothing to resume (no checkpoint in {self.run_dir})")
             state = load_checkpoint(last)
             cfg = distill_config_from_dict(json.loads(state["distill_config"]))
+            for text in overrides or []:  # e.g. a longer max_minutes
+                cfg = _merge(cfg, parse_override(text), f"--set {text}")
         elif last.exists():
             raise UserError(
                 f"{self.run_dir}: run folder has a checkpoint; use --resume or a new --run"
@@ -174,8 +177,6 @@ class DistillTrainer:
         if cfg.threads:
             torch.set_num_threads(cfg.threads)
         self.train_cfg = self._as_train_config()
-        from polymimic.learn.train import env_device
-
         distributed.init_from_env(env_device(self.train_cfg))
         self.main = distributed.is_main()
         rank = distributed.rank()

@@ -41,11 +41,15 @@ class Policy:
         return str(self.data.get("kind", ""))
 
     def env_config(self):
-        """The TrackingEnvConfig the policy was trained with (its ``cfg.env`` overrides)."""
+        """The TrackingEnvConfig the policy was trained with (its ``cfg.env`` overrides), on the
+        mujoco CPU backend whatever it trained on: one environment gains nothing from a GPU, and
+        a policy trained on warp/CUDA then renders and plays on any laptop."""
         from polymimic.env.tracking import TrackingEnvConfig
 
+        env = {k: v for k, v in dict(self.cfg.env).items() if k != "device"}
+        env["backend"] = "cpu"
         try:
-            return TrackingEnvConfig.from_dict(dict(self.cfg.env))
+            return TrackingEnvConfig.from_dict(env)
         except TypeError as e:
             raise UserError(f"{self.path}: bad env config {self.cfg.env}: {e}") from None
 
