@@ -52,7 +52,7 @@ def _cmd_eval(args) -> None:
 def _cmd_train_unified(args) -> None:
     """train scratch / train finetune: PPO on all clips (stage 3 and its baseline)."""
     from polymimic.dataset import PAPER_CLIPS
-    from polymimic.learn.config import make_config
+    from polymimic.learn.config import _merge, make_config, parse_override
     from polymimic.learn.train import PPOTrainer
 
     kind = args.train_command
@@ -69,6 +69,8 @@ def _cmd_train_unified(args) -> None:
             _, student_cfg, _ = load_actor(init)  # validates the file first
             cfg.policy = student_cfg.policy
             cfg.env = student_cfg.env
+            for text in args.set:  # --set still wins (e.g. env.backend=warp)
+                cfg = _merge(cfg, parse_override(text), f"--set {text}")
         summary = PPOTrainer(cfg, run, init_checkpoint=init, kind=kind).train()
     print(json.dumps(summary, indent=2))
 

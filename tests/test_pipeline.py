@@ -163,3 +163,16 @@ def test_pipeline_reuses_finished_runs_and_refuses_a_changed_config(tmp_path, ex
     resumed = run_job(job)
     assert resumed["iteration"] == first["iteration"] and resumed["samples"] == first["samples"]
     assert (tmp_path / "scratch" / "summary.json").is_file()
+
+
+def test_finetune_cli_takes_the_students_env_and_policy_and_keeps_set_overrides(tmp_path, experts):
+    DistillTrainer(_smoke_cfg(experts, 0.5), tmp_path / "d", show_progress=False).train()
+    student = tmp_path / "d" / "checkpoints" / "best.pt"
+    run = tmp_path / "ft"
+    args = ["train", "finetune", "--init", str(student), "--clips", "walk", "swing",
+            "--preset", "tiny", "--run", str(run), "--set", "env.start_prob=0.5"]  # fmt: skip
+    assert main(args) == 0
+    cfg = json.loads((run / "config.json").read_text())
+    assert cfg["env"]["num_future"] == 1  # the student's observation layout
+    assert cfg["env"]["start_prob"] == 0.5  # --set applies on top of it
+    assert cfg["policy"]["actor_hidden"] == [32]
