@@ -108,6 +108,20 @@ def test_smoke_pipeline_writes_table_and_plots(tmp_path, experts, capsys):
     assert (out / "success_stage3.png").stat().st_size > 1000
     data = json.loads((out / "table1.json").read_text())
     assert data["info"]["dagger_ratios"] == [0.0, 0.75]
+    # every stage 2-3 row is evaluated from its release copy, with its logs beside it
+    from polymimic.eval.evaluate import evaluate_checkpoint
+
+    row = next(r for r in rows if r["experiment"] == "Stage 3: BC 25%, DAgger 75% + PPO")
+    assert row["checkpoint"] == str(out / "checkpoints" / "stage3_bc25_dagger75_ppo_seed0.pt")
+    again = evaluate_checkpoint(row["checkpoint"])
+    assert again["gt_err"] == pytest.approx(float(row["gt_err"]), abs=1e-6)
+    assert (out / "runs" / "stage3_bc25_dagger75_ppo_seed0" / "metrics.csv").is_file()
+    assert int(row["samples"]) > 0 and row["best_iteration"]
+    assert "`" + row["checkpoint"] + "`" in table
+    # a second invocation reuses every run: nothing is trained again
+    runs_before = sorted(p.stat().st_mtime_ns for p in (tmp_path / "runs").rglob("last.pt"))
+    assert main(args) == 0
+    assert sorted(p.stat().st_mtime_ns for p in (tmp_path / "runs").rglob("last.pt")) == runs_before
 
 
 def test_pipeline_rejects_bad_ratio(tmp_path):

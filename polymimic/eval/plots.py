@@ -74,20 +74,31 @@ def plot_runs(run_dirs: list[str | Path], out: str | Path, x: str = "iteration")
 
 
 def plot_success(run_dirs: dict[str, str | Path], out: str | Path, title: str = "") -> Path:
-    """Tracking success rate against epoch for several runs (the paper's Figures 2-5)."""
+    """Tracking success rate against epoch for several runs (the paper's Figures 2-5), and
+    beside it the eval gt_err of the same evaluations."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(6, 4))
+    fig, (ax, ax_gt) = plt.subplots(1, 2, figsize=(11, 4))
     for label, d in run_dirs.items():
-        xs, ys = _series(read_metrics(d), "iteration", "eval_success")
+        metrics = read_metrics(d)
+        xs, ys = _series(metrics, "iteration", "eval_success")
         ax.plot(xs, ys, marker="o", ms=3, label=label)
+        xs, ys = _series(metrics, "iteration", "eval_gt_err")
+        ax_gt.plot(xs, ys, marker="o", ms=3, label=label)
     ax.set_xlabel("epoch")
     ax.set_ylabel("tracking success rate")
     ax.set_ylim(-0.05, 1.05)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     ax.set_title(title)
+    ax_gt.set_xlabel("epoch")
+    ax_gt.set_ylabel("eval gt_err (m, log scale)")
+    ax_gt.set_yscale("log")
+    ax_gt.axhline(0.065, color="grey", ls="--", lw=1)
+    ax_gt.grid(alpha=0.3, which="both")
+    ax_gt.set_title("eval gt_err (dashed: 0.065 m)")
+    fig.tight_layout()
     return _save(fig, out)

@@ -77,6 +77,28 @@ PIPELINE_PRESETS: dict[str, PipelinePreset] = {
 }
 
 
+def variant_slug(ratio: float) -> str:
+    if ratio == 0.0:
+        return "bc"
+    return f"bc{round(100 * (1 - ratio))}_dagger{round(100 * ratio)}"
+
+
+def release_run(run: Path, out_dir: Path, slug: str) -> Path:
+    """A run's best policy as a small checkpoint ``out_dir/checkpoints/<slug>.pt`` and its logs
+    in ``out_dir/runs/<slug>/``: what Table 1 is evaluated from and its plots are drawn from."""
+    import shutil
+
+    from polymimic.learn.checkpoint import slim_checkpoint
+
+    ckpt = slim_checkpoint(run / "checkpoints" / "best.pt", out_dir / "checkpoints" / f"{slug}.pt")
+    logs = out_dir / "runs" / slug
+    logs.mkdir(parents=True, exist_ok=True)
+    for name in ("metrics.csv", "summary.json", "config.json", "eval_best.json"):
+        if (run / name).is_file():
+            shutil.copyfile(run / name, logs / name)
+    return ckpt
+
+
 def _expert_path(experts_dir: Path, clip: str) -> Path | None:
     for p in (experts_dir / f"{clip}.pt", experts_dir / clip / "checkpoints" / "best.pt"):
         if p.is_file():
@@ -86,6 +108,7 @@ def _expert_path(experts_dir: Path, clip: str) -> Path | None:
 
 def _eval_row(results: dict) -> dict:
     return {
+        "checkpoint": str(results.get("checkpoint", "")),
         "success": results["success"],
         "gt_err": results["gt_err"],
         "clips": {k: (v["success"], v["gt_err"]) for k, v in results["clips"].items()},
@@ -307,33 +330,54 @@ def run_pipeline(
             PPOTrainer(cfg, run, kind="expert", show_progress=show_progress).train()
             path = run / "checkpoints" / "best.pt"
         expert_paths[clip] = path
-        rows.setdefault(f"Stage 1: Expert {clip}", []).append(
-            _eval_row(evaluate_checkpoint(path, clips=[clip]))
-        )
+        results = evaluate_checkpoint(path, clips=[clip])
+        row = {**_eval_row(results), "samples": results["samples"]}
+        row["best_iteration"] = results["iteration"]
+        rows.setdefault(f"Stage 1: Expert {clip}", []).append(row)
 
     # Stages 2 and 3 and the baseline
     planned = plan_jobs(pp, expert_paths, runs_dir, dagger_ratios, seeds)
     _run_jobs(planned, jobs, show_progress)
     by_name = {j.name: j for j in planned}
+
+    def add_row(row_name: str, job_name: str, slug: str, curve: str, label: str) -> None:
+        run = by_name[job_name].run
+        ckpt = release_run(run, out_dir, slug)  # the table is evaluated from the release copy
+        row = _eval_row(evaluate_checkpoint(ckpt))
+        summary = json.loads((run / "summary.json").read_text())
+        row.update(
+            samples=summary.get("samples"),
+            train_wall_s=summary.get("wall_s"),
+            best_iteration=(summary.get("best") or {}).get("iteration"),
+        )
+        rows.setdefault(row_name, []).append(row)
+        curves.setdefault(curve, {})[label] = out_dir / "runs" / slug
+
     for seed in range(seeds):
         tag = f"seed{seed}"
         for ratio in dagger_ratios:
-            run = by_name[f"distill_r{ratio:g} {tag}"].run
-            rows.setdefault(f"Stage 2: {variant_name(ratio)}", []).append(
-                _eval_row(evaluate_checkpoint(run / "checkpoints" / "best.pt"))
+            add_row(
+                f"Stage 2: {variant_name(ratio)}",
+                f"distill_r{ratio:g} {tag}",
+                f"stage2_{variant_slug(ratio)}_{tag}",
+                "stage2",
+                f"{variant_name(ratio)} ({tag})",
             )
-            curves.setdefault("stage2", {})[f"{variant_name(ratio)} ({tag})"] = run
         for ratio in dagger_ratios:
-            run = by_name[f"finetune_r{ratio:g} {tag}"].run
-            rows.setdefault(f"Stage 3: {variant_name(ratio)} + PPO", []).append(
-                _eval_row(evaluate_checkpoint(run / "checkpoints" / "best.pt"))
+            add_row(
+                f"Stage 3: {variant_name(ratio)} + PPO",
+                f"finetune_r{ratio:g} {tag}",
+                f"stage3_{variant_slug(ratio)}_ppo_{tag}",
+                "stage3",
+                f"{variant_name(ratio)} + PPO ({tag})",
             )
-            curves.setdefault("stage3", {})[f"{variant_name(ratio)} + PPO ({tag})"] = run
-        run = by_name[f"scratch {tag}"].run
-        rows.setdefault("Baseline: Direct PPO w/o BC", []).append(
-            _eval_row(evaluate_checkpoint(run / "checkpoints" / "best.pt"))
+        add_row(
+            "Baseline: Direct PPO w/o BC",
+            f"scratch {tag}",
+            f"baseline_direct_ppo_{tag}",
+            "stage3",
+            f"Direct PPO ({tag})",
         )
-        curves.setdefault("stage3", {})[f"Direct PPO ({tag})"] = run
 
     wall = time.perf_counter() - t_start
     info = {
@@ -343,9 +387,9 @@ def run_pipeline(
         "dagger_ratios": list(dagger_ratios),
         "jobs": jobs,
         "wall_s": round(wall, 1),
-        "train_wall_s": {
-            j.name: json.loads((j.run / "summary.json").read_text()).get("wall_s") for j in planned
-        },
+        "train_wall_s": round(
+            sum(json.loads((j.run / "summary.json").read_text())["wall_s"] for j in planned), 1
+        ),
     }
     paths = write_table(rows, out_dir, info)
     paths += write_plots(curves, out_dir)
@@ -363,8 +407,10 @@ def write_table(rows: dict[str, list[dict]], out_dir: Path, info: dict) -> list[
     md = [
         "# Table 1: tracking success rate and eval gt_err",
         "",
-        f"preset `{info['preset']}`, clips {', '.join(clips)}, seeds {info['seeds']}, "
-        f"wall time {info['wall_s']:.0f} s. Each cell: success (gt_err m); mean ± std over seeds.",
+        f"preset `{info['preset']}`, clips {', '.join(clips)}, seeds {info['seeds']}; stage 2-3 "
+        f"training {info['train_wall_s'] / 60:.0f} min in all ({info['jobs']} at a time), this "
+        f"command {info['wall_s'] / 60:.0f} min. Each cell: success (gt_err m); mean ± std over "
+        "seeds. Every number is `polymimic eval` of the checkpoint listed below.",
         "",
         "| Experiment | Tracking success rate (↑) | Eval gt_err (↓) | " + " | ".join(clips) + " |",
         "|---|---|---|" + "---|" * len(clips),
@@ -385,6 +431,8 @@ def write_table(rows: dict[str, list[dict]], out_dir: Path, info: dict) -> list[
         md.append(f"| {name} | {succ} | {gt} | " + " | ".join(cells) + " |")
         for i, r in enumerate(runs):
             row = {"experiment": name, "seed": i, "success": r["success"], "gt_err": r["gt_err"]}
+            for key in ("checkpoint", "samples", "train_wall_s", "best_iteration"):
+                row[key] = r.get(key, "")
             for c in clips:
                 if c in r["clips"]:
                     row[f"{c}_success"] = int(r["clips"][c][0])
@@ -392,8 +440,30 @@ def write_table(rows: dict[str, list[dict]], out_dir: Path, info: dict) -> list[
             csv_rows.append(row)
     out_dir.mkdir(parents=True, exist_ok=True)
     md_path, csv_path = out_dir / "table1.md", out_dir / "table1.csv"
+    md += [
+        "",
+        "| Experiment | seed | checkpoint | samples | training (min) | best epoch |",
+        "|---|---|---|---|---|---|",
+    ]
+    for name, runs in rows.items():
+        for i, r in enumerate(runs):
+            wall = r.get("train_wall_s")
+            md.append(
+                f"| {name} | {i} | `{r.get('checkpoint', '')}` | {r.get('samples') or ''} | "
+                f"{'' if wall is None else f'{wall / 60:.1f}'} | "
+                f"{r.get('best_iteration') or ''} |"
+            )
     atomic_write(md_path, lambda t: Path(t).write_text("\n".join(md) + "\n"))
-    header = ["experiment", "seed", "success", "gt_err"]
+    header = [
+        "experiment",
+        "seed",
+        "success",
+        "gt_err",
+        "checkpoint",
+        "samples",
+        "train_wall_s",
+        "best_iteration",
+    ]
     for c in clips:
         header += [f"{c}_success", f"{c}_gt_err"]
 
