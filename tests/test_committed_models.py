@@ -1,5 +1,6 @@
-"""The committed experts reproduce their committed evaluation results."""
+"""The committed experts, Table 1 and the demo reproduce their committed evaluation results."""
 
+import csv
 import json
 from pathlib import Path
 
@@ -24,6 +25,33 @@ def test_committed_expert_reproduces_its_results(path):
 def test_walk_expert_meets_the_goal():
     saved = json.loads((MODELS / "walk" / "eval.json").read_text())
     assert saved["success"] == 1.0 and saved["clips"]["walk"]["gt_err"] <= 0.06
+
+
+ROOT = MODELS.parent.parent
+TABLE = ROOT / "results" / "table1.csv"
+TABLE_ROWS = list(csv.DictReader(open(TABLE))) if TABLE.is_file() else []
+UNIFIED_ROWS = [r for r in TABLE_ROWS if not r["experiment"].startswith("Stage 1")]
+
+
+def test_table1_is_committed_with_every_row():
+    names = {r["experiment"] for r in TABLE_ROWS}
+    for name in ("Stage 2: BC w/o DAgger", "Stage 2: BC 75%, DAgger 25%",
+                 "Stage 2: BC 25%, DAgger 75%", "Stage 3: BC w/o DAgger + PPO",
+                 "Stage 3: BC 75%, DAgger 25% + PPO", "Stage 3: BC 25%, DAgger 75% + PPO",
+                 "Baseline: Direct PPO w/o BC"):  # fmt: skip
+        assert name in names, name
+
+
+@pytest.mark.parametrize(
+    "row", UNIFIED_ROWS, ids=[f"{r['experiment']} seed{r['seed']}" for r in UNIFIED_ROWS]
+)
+def test_committed_table1_row_reproduces_with_polymimic_eval(row):
+    fresh = evaluate_checkpoint(ROOT / row["checkpoint"])
+    assert fresh["success"] == pytest.approx(float(row["success"]), abs=1e-9)
+    assert fresh["gt_err"] == pytest.approx(float(row["gt_err"]), abs=1e-6)
+    for clip, c in fresh["clips"].items():
+        assert c["success"] == bool(int(row[f"{clip}_success"]))
+        assert c["gt_err"] == pytest.approx(float(row[f"{clip}_gt_err"]), abs=2e-6)
 
 
 UNIFIED = MODELS.parent / "unified" / "policy.pt"

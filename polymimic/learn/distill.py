@@ -26,7 +26,15 @@ from polymimic.learn import distributed
 from polymimic.learn.checkpoint import load_checkpoint, save_checkpoint
 from polymimic.learn.config import PolicyConfig, TrainConfig, _merge, config_to_dict, parse_override
 from polymimic.learn.networks import Actor, gaussian_log_prob
-from polymimic.learn.train import MetricsLog, _to_cpu, build_actor, env_device, make_env
+from polymimic.learn.train import (
+    MetricsLog,
+    _to_cpu,
+    build_actor,
+    env_device,
+    make_env,
+    progress_state,
+    restore_progress,
+)
 from polymimic.motion.clip import atomic_write
 
 
@@ -226,11 +234,7 @@ class DistillTrainer:
             raise UserError("checkpoint observation layout differs from this environment's")
         self.student.load_state_dict(state["actor"])
         self.opt.load_state_dict(state["opt"])
-        self.iteration = int(state["iteration"])
-        self.samples = int(state["samples"])
-        self.wall = float(state.get("wall_s", 0.0))
-        self.best = json.loads(state["best"]) if state.get("best") else None
-        torch.set_rng_state(state["rng"])
+        restore_progress(self, state)
 
     def _add(self, obs: torch.Tensor, act: torch.Tensor) -> None:
         n = obs.shape[0]
@@ -319,11 +323,7 @@ class DistillTrainer:
             "sim": self.env.sim_info,
             "actor": _to_cpu(self.student.state_dict()),
             "opt": _to_cpu(self.opt.state_dict()),
-            "iteration": self.iteration,
-            "samples": self.samples,
-            "wall_s": self.wall,
-            "best": json.dumps(self.best) if self.best else "",
-            "rng": torch.get_rng_state(),
+            **progress_state(self),
         }
         return save_checkpoint(self.run_dir / "checkpoints" / name, payload)
 

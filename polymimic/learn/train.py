@@ -183,17 +183,11 @@ class PPOTrainer:
         self.actor.load_state_dict(state["actor"])
         self.critic.load_state_dict(state["critic"])
         self.ppo.load_state_dict(state["ppo"])
-        self.iteration = int(state["iteration"])
-        self.samples = int(state["samples"])
-        self.wall = float(state.get("wall_s", 0.0))
-        self.best = json.loads(state["best"]) if state.get("best") else None
-        torch.set_rng_state(state["rng"])
-        if self.device.type == "cuda" and "cuda_rng" in state:
-            torch.cuda.set_rng_state(state["cuda_rng"], self.device)
+        restore_progress(self, state)
 
     def payload(self) -> dict:
         """The checkpoint's content, every tensor on the CPU (loadable anywhere)."""
-        out = {
+        return {
             "kind": self.kind,
             "config": config_to_dict(self.cfg),
             "clips": list(self.cfg.clips),
@@ -202,15 +196,8 @@ class PPOTrainer:
             "actor": _to_cpu(self.actor.state_dict()),
             "critic": _to_cpu(self.critic.state_dict()),
             "ppo": _to_cpu(self.ppo.state_dict()),
-            "iteration": self.iteration,
-            "samples": self.samples,
-            "wall_s": self.wall,
-            "best": json.dumps(self.best) if self.best else "",
-            "rng": torch.get_rng_state(),
+            **progress_state(self),
         }
-        if self.device.type == "cuda":  # actions and minibatches are drawn on the device
-            out["cuda_rng"] = torch.cuda.get_rng_state(self.device)
-        return out
 
     def save(self, name: str = "last.pt") -> Path:
         return save_checkpoint(self.ckpt_dir / name, self.payload())
@@ -367,6 +354,30 @@ class PPOTrainer:
             text = json.dumps(summary, indent=2)
             atomic_write(self.run_dir / "summary.json", lambda t: Path(t).write_text(text))
         return summary
+
+
+def progress_state(trainer) -> dict:
+    """A trainer's counters, best evaluation and random state, for its checkpoints."""
+    out = {
+        "iteration": trainer.iteration,
+        "samples": trainer.samples,
+        "wall_s": trainer.wall,
+        "best": json.dumps(trainer.best) if trainer.best else "",
+        "rng": torch.get_rng_state(),
+    }
+    if trainer.device.type == "cuda":  # actions and minibatches are drawn on the device
+        out["cuda_rng"] = torch.cuda.get_rng_state(trainer.device)
+    return out
+
+
+def restore_progress(trainer, state: dict) -> None:
+    trainer.iteration = int(state["iteration"])
+    trainer.samples = int(state["samples"])
+    trainer.wall = float(state.get("wall_s", 0.0))
+    trainer.best = json.loads(state["best"]) if state.get("best") else None
+    torch.set_rng_state(state["rng"])
+    if trainer.device.type == "cuda" and "cuda_rng" in state:
+        torch.cuda.set_rng_state(state["cuda_rng"], trainer.device)
 
 
 def _to_cpu(obj):
