@@ -55,8 +55,9 @@ PIPELINE_PRESETS: dict[str, PipelinePreset] = {
     "cpu": PipelinePreset(
         clips=PAPER_CLIPS,
         expert_preset="cpu",
-        # wall-clock budgets sized for two jobs side by side on a 2-core machine (--jobs 2):
-        # 18 min per distillation and per fine-tune, 36 min (their sum) for the baseline
+        # budgets sized for two jobs side by side on a 2-core machine (--jobs 2): 18 min per
+        # distillation and per fine-tune; the baseline gets about the env samples of the whole
+        # chain it competes with (six experts 6.7 M + distillation ~2 M + fine-tune ~2 M)
         distill={
             **DISTILL_PRESETS["cpu"],
             "max_minutes": 18.0,
@@ -66,7 +67,7 @@ PIPELINE_PRESETS: dict[str, PipelinePreset] = {
         ppo_preset="cpu",
         ppo_overrides=["max_samples=0", "stop_on_success=False"],
         finetune_overrides=["max_minutes=18.0", "ppo.critic_warmup_iterations=20"],
-        scratch_overrides=["max_minutes=36.0"],
+        scratch_overrides=["max_minutes=0", "max_samples=11000000"],
     ),
     "paper": PipelinePreset(
         clips=PAPER_CLIPS,
