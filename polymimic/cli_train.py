@@ -69,6 +69,7 @@ def _cmd_train_unified(args) -> None:
             _, student_cfg, _ = load_actor(init)  # validates the file first
             cfg.policy = student_cfg.policy
             cfg.env = student_cfg.env
+            cfg.freeze_actor_normalizer = True
             for text in args.set:  # --set still wins (e.g. env.backend=warp)
                 cfg = _merge(cfg, parse_override(text), f"--set {text}")
         summary = PPOTrainer(cfg, run, init_checkpoint=init, kind=kind).train()
@@ -140,6 +141,7 @@ def _cmd_pipeline(args) -> None:
         dagger_ratios=ratios,
         seeds=args.seeds,
         jobs=args.jobs,
+        threads=args.threads,
     )
     print(Path(args.out, "table1.md").read_text())
     print(f"wall time {result['wall_s']:.0f} s; wrote {', '.join(result['files'])}")
@@ -236,6 +238,7 @@ def add_commands(sub) -> None:
         default=1,
         help="trainings at once, each in its own process with cpu_count/jobs threads",
     )
+    pl.add_argument("--threads", type=int, default=0, help="threads per training (0: auto)")
     pl.set_defaults(func=_cmd_pipeline)
 
     e = sub.add_parser("eval", help="evaluate a checkpoint: per-clip gt_err and success")

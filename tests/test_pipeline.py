@@ -190,3 +190,14 @@ def test_finetune_cli_takes_the_students_env_and_policy_and_keeps_set_overrides(
     assert cfg["env"]["num_future"] == 1  # the student's observation layout
     assert cfg["env"]["start_prob"] == 0.5  # --set applies on top of it
     assert cfg["policy"]["actor_hidden"] == [32]
+    # the student's observation statistics are kept: its network was fitted to them
+    assert cfg["freeze_actor_normalizer"] is True
+    import torch
+
+    from polymimic.learn.checkpoint import load_checkpoint
+
+    before = load_checkpoint(student)["actor"]
+    after = load_checkpoint(run / "checkpoints" / "last.pt")["actor"]
+    for key in ("normalizer.mean", "normalizer.var", "normalizer.count"):
+        assert torch.equal(before[key], after[key]), key
+    assert not torch.equal(before["net.0.weight"], after["net.0.weight"])  # PPO did update

@@ -35,6 +35,9 @@ class TrainConfig:
     target_gt_err: float = 0.06
     seed: int = 0
     threads: int = 0  # torch threads (0: leave torch's default)
+    # keep the actor's observation statistics fixed: a fine-tuned (distilled) network was fitted
+    # to them, and re-estimating them on its own rollouts shifts every input it sees
+    freeze_actor_normalizer: bool = False
     env: dict = field(default_factory=dict)  # TrackingEnvConfig overrides
     policy: PolicyConfig = field(default_factory=PolicyConfig)
     ppo: PPOConfig = field(default_factory=PPOConfig)

@@ -66,7 +66,11 @@ PIPELINE_PRESETS: dict[str, PipelinePreset] = {
         },
         ppo_preset="cpu",
         ppo_overrides=["max_samples=0", "stop_on_success=False"],
-        finetune_overrides=["max_minutes=18.0", "ppo.critic_warmup_iterations=20"],
+        finetune_overrides=[
+            "max_minutes=18.0",
+            "ppo.critic_warmup_iterations=20",
+            "ppo.actor_lr=2e-5",  # the anchors' (PM2) actor lr: a fitted policy, small steps
+        ],
         scratch_overrides=["max_minutes=0", "max_samples=11000000"],
     ),
     "paper": PipelinePreset(
@@ -74,6 +78,7 @@ PIPELINE_PRESETS: dict[str, PipelinePreset] = {
         expert_preset="paper",
         distill=DISTILL_PRESETS["paper"],
         ppo_preset="paper",
+        finetune_overrides=["ppo.critic_warmup_iterations=20"],
     ),
 }
 
@@ -235,6 +240,7 @@ def plan_jobs(
             cfg = make_config(pp.ppo_preset, overrides, clips=tuple(pp.clips))
             cfg.env = dict(pp.distill.get("env", cfg.env))
             cfg.policy = copy.deepcopy(student_policy)
+            cfg.freeze_actor_normalizer = True  # the student was fitted to its statistics
             jobs.append(
                 Job(
                     f"finetune_r{ratio:g} {tag}",
@@ -248,19 +254,20 @@ def plan_jobs(
     return jobs
 
 
-def _run_jobs(jobs: list[Job], workers: int, show_progress: bool) -> None:
+def _run_jobs(jobs: list[Job], workers: int, show_progress: bool, threads: int = 0) -> None:
     """Run jobs in dependency order, ``workers`` at a time in separate processes (each with
-    cpu_count // workers threads) or, with one worker, here with progress bars."""
+    ``threads`` threads, default cpu_count // workers) or, with one worker, here with progress
+    bars (``threads`` 0: torch's and MuJoCo's defaults)."""
     if workers <= 1:
         for job in jobs:
             print(f"[pipeline] {job.name}: {job.run}", flush=True)
-            run_job(job, show_progress=show_progress)
+            run_job(job, threads, show_progress=show_progress)
         return
     import multiprocessing
     import os
     from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 
-    threads = max(1, (os.cpu_count() or 1) // workers)
+    threads = threads or max(1, (os.cpu_count() or 1) // workers)
     pending, running, finished = list(jobs), {}, set()
     t0 = time.perf_counter()
     ctx = multiprocessing.get_context("spawn")
@@ -299,6 +306,7 @@ def run_pipeline(
     seeds: int = 1,
     show_progress: bool = True,
     jobs: int = 1,
+    threads: int = 0,
 ) -> dict:
     """The whole chain. Runs that finished are reused and partial ones resumed, so an
     interrupted pipeline continues where it stopped; ``jobs`` trains that many at once."""
@@ -338,7 +346,7 @@ def run_pipeline(
 
     # Stages 2 and 3 and the baseline
     planned = plan_jobs(pp, expert_paths, runs_dir, dagger_ratios, seeds)
-    _run_jobs(planned, jobs, show_progress)
+    _run_jobs(planned, jobs, show_progress, threads)
     by_name = {j.name: j for j in planned}
 
     def add_row(row_name: str, job_name: str, slug: str, curve: str, label: str) -> None:

@@ -153,6 +153,7 @@ class PPOTrainer:
             self._init_from(init_checkpoint)
         if state is not None:
             self._restore(state)
+        self.actor.normalizer.frozen = cfg.freeze_actor_normalizer
         distributed.broadcast_module(self.actor)  # identical start on every rank
         distributed.broadcast_module(self.critic)
         if not self.main:
