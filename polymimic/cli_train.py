@@ -7,7 +7,13 @@ from pathlib import Path
 
 from polymimic.errors import UserError
 
-_UNIFIED = Path(__file__).resolve().parent.parent / "models" / "unified" / "policy.pt"
+# the paper's method (BC 25% + DAgger 75%, then PPO) from the committed Table 1 run
+_UNIFIED = (
+    Path(__file__).resolve().parent.parent
+    / "results"
+    / "checkpoints"
+    / "stage3_bc25_dagger75_ppo_seed0.pt"
+)
 
 
 def _check_clips(names) -> list[str]:

@@ -54,17 +54,16 @@ def test_committed_table1_row_reproduces_with_polymimic_eval(row):
         assert c["gt_err"] == pytest.approx(float(row[f"{clip}_gt_err"]), abs=2e-6)
 
 
-UNIFIED = MODELS.parent / "unified" / "policy.pt"
+UNIFIED = ROOT / "results" / "checkpoints" / "stage3_bc25_dagger75_ppo_seed0.pt"
 
 
-@pytest.mark.skipif(not UNIFIED.is_file(), reason="no committed unified policy")
 def test_demo_evaluates_the_unified_policy_and_renders_each_clip(tmp_path, capsys):
     from polymimic.cli import main
 
     args = ["demo", "--out", str(tmp_path), "--seconds", "0.2", "--width", "64", "--height", "48"]
     assert main(args) == 0
-    saved = json.loads((UNIFIED.parent / "eval.json").read_text())
+    row = next(r for r in TABLE_ROWS if Path(r["checkpoint"]).name == UNIFIED.name)
     out = capsys.readouterr().out
-    for clip, c in saved["clips"].items():
+    for clip in ("walk", "skip_to_stand", "crouch", "crouch_to_lie", "swing", "crawl"):
         assert (tmp_path / f"{clip}.mp4").stat().st_size > 0
-        assert f"{c['gt_err']:.4f}" in out  # the printed table reproduces the committed results
+        assert f"{float(row[clip + '_gt_err']):.4f}" in out  # the printed table is Table 1's

@@ -292,8 +292,11 @@ class PPOTrainer:
         obs = self.env.reset()
         start_wall = self.wall
         t0 = time.perf_counter()
+        total = cfg.max_iterations
+        if cfg.max_samples:  # the bar counts to the budget that binds first
+            total = min(total, math.ceil(cfg.max_samples / (T * N * world)))
         bar = tqdm(
-            total=cfg.max_iterations,
+            total=total,
             initial=self.iteration,
             desc=f"{self.kind} {','.join(cfg.clips)[:40]}",
             disable=not (self.show_progress and self.main),
