@@ -201,3 +201,16 @@ def test_finetune_cli_takes_the_students_env_and_policy_and_keeps_set_overrides(
     for key in ("normalizer.mean", "normalizer.var", "normalizer.count"):
         assert torch.equal(before[key], after[key]), key
     assert not torch.equal(before["net.0.weight"], after["net.0.weight"])  # PPO did update
+
+
+def test_finetune_best_counts_only_policies_that_ppo_has_updated(tmp_path, experts):
+    init = experts["walk"]
+    overrides = ["ppo.critic_warmup_iterations=2", "max_iterations=3"]
+    cfg = make_config("tiny", overrides, clips=("walk",))
+    t = PPOTrainer(cfg, tmp_path / "a", init_checkpoint=init, kind="finetune", show_progress=False)
+    assert t.train()["best"]["iteration"] == 3  # evaluations 1 and 2 are the initial actor
+    # no evaluation after the warm-up at all: best.pt is the final policy
+    cfg = make_config("tiny", ["ppo.critic_warmup_iterations=5"], clips=("walk",))
+    t = PPOTrainer(cfg, tmp_path / "b", init_checkpoint=init, kind="finetune", show_progress=False)
+    assert t.train()["best"]["iteration"] == 2
+    assert (tmp_path / "b" / "checkpoints" / "best.pt").is_file()

@@ -68,7 +68,7 @@ PIPELINE_PRESETS: dict[str, PipelinePreset] = {
         ppo_overrides=["max_samples=0", "stop_on_success=False"],
         finetune_overrides=[
             "max_minutes=18.0",
-            "ppo.critic_warmup_iterations=20",
+            "ppo.critic_warmup_iterations=50",  # a fitted actor waits for a fitted critic
             "ppo.actor_lr=2e-5",  # the anchors' (PM2) actor lr: a fitted policy, small steps
         ],
         scratch_overrides=["max_minutes=0", "max_samples=11000000"],

@@ -244,16 +244,18 @@ class PPOTrainer:
         return evaluate_actor(self.actor, self.cfg, clips=list(self.cfg.clips))
 
     def _better(self, ev: dict) -> bool:
+        if self.ppo.num_updates <= self.cfg.ppo.critic_warmup_iterations:
+            return False  # the actor has not been updated yet: that is still the initial policy
         if self.best is None:
             return True
         return (ev["success"], -ev["gt_err"]) > (self.best["success"], -self.best["gt_err"])
 
-    def _log_eval(self, row: dict) -> dict:
+    def _log_eval(self, row: dict, final: bool = False) -> dict:
         ev = self.evaluate()
         row.update(eval_success=ev["success"], eval_gt_err=round(ev["gt_err"], 5))
         for name, c in ev["clips"].items():
             self.tb.add_scalar(f"eval_clip/{name}_gt_err", c["gt_err"], self.iteration)
-        if self._better(ev):
+        if (final and self.best is None) or self._better(ev):
             self.best = {
                 "iteration": self.iteration,
                 "samples": self.samples,
@@ -344,6 +346,8 @@ class PPOTrainer:
                 gt=f"{last_eval.get('gt_err', float('nan')):.3f}",
             )
         bar.close()
+        if self.main and self.best is None:  # no evaluation counted: best is the final policy
+            self._log_eval({}, final=True)
         summary = {
             "stop_reason": stop_reason,
             "iteration": self.iteration,
