@@ -7,13 +7,24 @@ from pathlib import Path
 
 from polymimic.errors import UserError
 
-# the paper's method (BC 25% + DAgger 75%, then PPO) from the committed Table 1 run
-_UNIFIED = (
-    Path(__file__).resolve().parent.parent
-    / "results"
-    / "checkpoints"
-    / "stage3_bc25_dagger75_ppo_seed0.pt"
-)
+_ROOT = Path(__file__).resolve().parent.parent
+_TABLE1 = _ROOT / "results" / "table1.csv"
+
+
+def best_unified_policy(table: Path = _TABLE1) -> tuple[str, Path]:
+    """The committed Table 1's best unified policy (stages 2-3 and the baseline): the highest
+    success rate, then the lowest gt_err. Returns (experiment, checkpoint path)."""
+    import csv
+
+    if not table.is_file():
+        raise UserError(f"{table}: no Table 1 here (make one: `polymimic pipeline`)")
+    with open(table, newline="") as f:
+        rows = [r for r in csv.DictReader(f) if not r["experiment"].startswith("Stage 1")]
+    if not rows:
+        raise UserError(f"{table}: holds no unified policy")
+    best = max(rows, key=lambda r: (float(r["success"]), -float(r["gt_err"])))
+    path = Path(best["checkpoint"])
+    return best["experiment"], path if path.is_absolute() else _ROOT / path
 
 
 def _check_clips(names) -> list[str]:
@@ -160,7 +171,11 @@ def _cmd_demo(args) -> None:
     from polymimic.eval.evaluate import evaluate_checkpoint, format_results
     from polymimic.viz.rollout import render_policy
 
-    ckpt = Path(args.checkpoint)
+    if args.checkpoint:
+        ckpt = Path(args.checkpoint)
+    else:
+        name, ckpt = best_unified_policy()
+        print(f"Table 1's best unified policy: {name} ({ckpt})")
     if not ckpt.is_file():
         raise UserError(f"{ckpt}: no unified policy there (train one: `polymimic pipeline`)")
     t0 = time.perf_counter()
@@ -260,7 +275,7 @@ def add_commands(sub) -> None:
     e.set_defaults(func=_cmd_eval)
 
     d = sub.add_parser("demo", help="evaluate the committed unified policy and render each clip")
-    d.add_argument("--checkpoint", default=str(_UNIFIED))
+    d.add_argument("--checkpoint", help="default: Table 1's best unified policy")
     d.add_argument("--out", default="demo")
     d.add_argument("--seconds", type=float, default=3.0, help="video length per clip")
     d.add_argument("--width", type=int, default=320)

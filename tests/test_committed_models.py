@@ -54,16 +54,17 @@ def test_committed_table1_row_reproduces_with_polymimic_eval(row):
         assert c["gt_err"] == pytest.approx(float(row[f"{clip}_gt_err"]), abs=2e-6)
 
 
-UNIFIED = ROOT / "results" / "checkpoints" / "stage3_bc25_dagger75_ppo_seed0.pt"
-
-
-def test_demo_evaluates_the_unified_policy_and_renders_each_clip(tmp_path, capsys):
+def test_demo_evaluates_the_best_unified_policy_and_renders_each_clip(tmp_path, capsys):
     from polymimic.cli import main
+    from polymimic.cli_train import best_unified_policy
 
+    name, ckpt = best_unified_policy()
+    row = next(r for r in UNIFIED_ROWS if r["experiment"] == name)
+    assert all(float(r["success"]) <= float(row["success"]) for r in UNIFIED_ROWS)
     args = ["demo", "--out", str(tmp_path), "--seconds", "0.2", "--width", "64", "--height", "48"]
     assert main(args) == 0
-    row = next(r for r in TABLE_ROWS if Path(r["checkpoint"]).name == UNIFIED.name)
     out = capsys.readouterr().out
+    assert name in out and ckpt.name in out
     for clip in ("walk", "skip_to_stand", "crouch", "crouch_to_lie", "swing", "crawl"):
         assert (tmp_path / f"{clip}.mp4").stat().st_size > 0
         assert f"{float(row[clip + '_gt_err']):.4f}" in out  # the printed table is Table 1's
