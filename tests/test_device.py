@@ -4,6 +4,8 @@ On the CPU: the warp backend's CPU device trains end to end, and the (unchanged)
 deterministic for a seed. The CUDA test runs only where a GPU is lent.
 """
 
+import json
+
 import pytest
 import torch
 
@@ -92,7 +94,7 @@ def test_gpu_trained_checkpoint_evaluates_and_plays_on_cpu(tmp_path):
     data = torch.load(path, weights_only=True)
     cfg = load_checkpoint(path)["config"]
     cfg["env"] = {**cfg["env"], "backend": "warp", "device": "cuda:7"}
-    data["config"] = cfg if isinstance(data["config"], dict) else __import__("json").dumps(cfg)
+    data["config"] = cfg if isinstance(data["config"], dict) else json.dumps(cfg)
     gpu_path = tmp_path / "gpu.pt"
     torch.save(data, gpu_path)
     on_cpu = evaluate_checkpoint(gpu_path, backend="cpu")

@@ -31,8 +31,10 @@ from polymimic.learn.train import (
     _to_cpu,
     build_actor,
     env_device,
+    improves,
     make_env,
     progress_state,
+    record_best,
     restore_progress,
 )
 from polymimic.motion.clip import atomic_write
@@ -330,21 +332,8 @@ class DistillTrainer:
     def _log_eval(self, row: dict) -> dict:
         ev = self.evaluate()
         row.update(eval_success=ev["success"], eval_gt_err=round(ev["gt_err"], 5))
-        better = self.best is None or (ev["success"], -ev["gt_err"]) > (
-            self.best["success"],
-            -self.best["gt_err"],
-        )
-        if better:
-            self.best = {
-                "iteration": self.iteration,
-                "samples": self.samples,
-                "wall_s": round(self.wall, 1),
-                "success": ev["success"],
-                "gt_err": ev["gt_err"],
-            }
-            self.save("best.pt")
-            text = json.dumps(ev, indent=2)
-            atomic_write(self.run_dir / "eval_best.json", lambda t: Path(t).write_text(text))
+        if improves(ev, self.best):
+            record_best(self, ev)
         return ev
 
     def _stop_reason(self) -> str | None:

@@ -164,7 +164,10 @@ class PPO:
                 value_loss = (v - targets[idx]).pow(2).mean()
                 self.actor_opt.zero_grad(set_to_none=True)
                 self.critic_opt.zero_grad(set_to_none=True)
-                (actor_loss + cfg.value_coef * value_loss).backward()
+                loss = cfg.value_coef * value_loss
+                if train_actor:  # during the critic warm-up the actor needs no gradients
+                    loss = loss + actor_loss
+                loss.backward()
                 distributed.average_gradients(self.params)
                 torch.nn.utils.clip_grad_norm_(self.actor.net.parameters(), cfg.max_grad_norm)
                 torch.nn.utils.clip_grad_norm_(self.critic.net.parameters(), cfg.max_grad_norm)

@@ -243,29 +243,15 @@ class PPOTrainer:
 
         return evaluate_actor(self.actor, self.cfg, clips=list(self.cfg.clips))
 
-    def _better(self, ev: dict) -> bool:
-        if self.ppo.num_updates <= self.cfg.ppo.critic_warmup_iterations:
-            return False  # the actor has not been updated yet: that is still the initial policy
-        if self.best is None:
-            return True
-        return (ev["success"], -ev["gt_err"]) > (self.best["success"], -self.best["gt_err"])
-
     def _log_eval(self, row: dict, final: bool = False) -> dict:
         ev = self.evaluate()
         row.update(eval_success=ev["success"], eval_gt_err=round(ev["gt_err"], 5))
         for name, c in ev["clips"].items():
             self.tb.add_scalar(f"eval_clip/{name}_gt_err", c["gt_err"], self.iteration)
-        if (final and self.best is None) or self._better(ev):
-            self.best = {
-                "iteration": self.iteration,
-                "samples": self.samples,
-                "wall_s": self.wall,
-                "success": ev["success"],
-                "gt_err": ev["gt_err"],
-            }
-            self.save("best.pt")
-            text = json.dumps(ev, indent=2)
-            atomic_write(self.run_dir / "eval_best.json", lambda t: Path(t).write_text(text))
+        # before the first actor update the actor is still the initial policy: not a candidate
+        actor_updated = self.ppo.num_updates > self.cfg.ppo.critic_warmup_iterations
+        if (final and self.best is None) or (actor_updated and improves(ev, self.best)):
+            record_best(self, ev)
         return ev
 
     def _stop_reason(self, last_eval: dict) -> str | None:
@@ -362,6 +348,25 @@ class PPOTrainer:
             text = json.dumps(summary, indent=2)
             atomic_write(self.run_dir / "summary.json", lambda t: Path(t).write_text(text))
         return summary
+
+
+def improves(ev: dict, best: dict | None) -> bool:
+    """Higher success rate first, then lower gt_err."""
+    return best is None or (ev["success"], -ev["gt_err"]) > (best["success"], -best["gt_err"])
+
+
+def record_best(trainer, ev: dict) -> None:
+    """Make ``ev`` the trainer's best: its summary, ``checkpoints/best.pt``, ``eval_best.json``."""
+    trainer.best = {
+        "iteration": trainer.iteration,
+        "samples": trainer.samples,
+        "wall_s": trainer.wall,
+        "success": ev["success"],
+        "gt_err": ev["gt_err"],
+    }
+    trainer.save("best.pt")
+    text = json.dumps(ev, indent=2)
+    atomic_write(trainer.run_dir / "eval_best.json", lambda t: Path(t).write_text(text))
 
 
 def progress_state(trainer) -> dict:
