@@ -37,8 +37,8 @@ import traceback
 import mujoco
 import torch
 
-from polymimic.sim.base import SimConfig
-from polymimic.sim.warp import cuda_available, make_sim, warp_available
+from polymimic.sim.base import SimConfig, make_sim
+from polymimic.sim.warp import cuda_available, warp_available
 
 SIZES = [1024, 4096, 16384]
 

@@ -17,7 +17,7 @@ def _cmd_humanoid(args) -> None:
     if args.out in (None, "-"):
         sys.stdout.write(text)
         return
-    from polymimic.motion.clip import atomic_write
+    from polymimic.utils import atomic_write
 
     atomic_write(Path(args.out), lambda tmp: Path(tmp).write_text(text))
     print(f"wrote {args.out}")

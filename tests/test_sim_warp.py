@@ -22,9 +22,9 @@ from polymimic import humanoid
 from polymimic.env.check import demo_clip
 from polymimic.errors import UserError
 from polymimic.motion.library import MotionLibrary
-from polymimic.sim.base import SimBackend, SimConfig
+from polymimic.sim.base import SimBackend, SimConfig, make_sim
 from polymimic.sim.cpu import CpuSim
-from polymimic.sim.warp import WarpSim, cuda_available, make_sim, warp_available
+from polymimic.sim.warp import WarpSim, cuda_available, warp_available
 
 pytestmark = pytest.mark.skipif(not warp_available(), reason="mujoco_warp is not installed")
 

@@ -153,7 +153,7 @@ class TrackingEnv:
         self.num_envs = n = int(num_envs)
         self.eval_mode = bool(eval_mode)
         if sim is None:
-            from polymimic.sim.warp import make_sim
+            from polymimic.sim.base import make_sim
 
             sim = make_sim(n, cfg.sim, backend=cfg.backend, device=cfg.device)
         if sim.num_envs != n:

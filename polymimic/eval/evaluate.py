@@ -16,7 +16,7 @@ import torch
 
 from polymimic import humanoid
 from polymimic.eval.metrics import FAIL_THRESHOLD
-from polymimic.motion.clip import atomic_write
+from polymimic.utils import atomic_write
 
 
 @torch.inference_mode()

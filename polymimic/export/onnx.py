@@ -30,7 +30,7 @@ import torch
 
 from polymimic import humanoid
 from polymimic.errors import UserError
-from polymimic.motion.clip import atomic_write
+from polymimic.utils import atomic_write
 
 FORMAT = "polymimic-onnx/1"
 _UMASK = os.umask(0o022)

@@ -16,7 +16,7 @@ import torch
 
 from polymimic import humanoid
 from polymimic.errors import UserError
-from polymimic.motion.clip import atomic_write
+from polymimic.utils import atomic_write
 
 FORMAT = "polymimic-checkpoint/1"
 

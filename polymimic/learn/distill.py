@@ -37,7 +37,7 @@ from polymimic.learn.train import (
     record_best,
     restore_progress,
 )
-from polymimic.motion.clip import atomic_write
+from polymimic.utils import atomic_write
 
 
 class ExpertBank:

@@ -22,7 +22,7 @@ from polymimic.errors import UserError
 from polymimic.learn.config import config_to_dict, make_config
 from polymimic.learn.distill import DISTILL_PRESETS, DistillConfig, DistillTrainer
 from polymimic.learn.train import PPOTrainer
-from polymimic.motion.clip import atomic_write
+from polymimic.utils import atomic_write
 
 PAPER_RATIOS = (0.0, 0.25, 0.75)  # BC only; 75% BC + 25% DAgger; 25% BC + 75% DAgger
 

@@ -28,7 +28,7 @@ from polymimic.learn.config import (
 )
 from polymimic.learn.networks import Actor, Critic, gaussian_log_prob
 from polymimic.learn.ppo import PPO, RolloutBuffer
-from polymimic.motion.clip import atomic_write
+from polymimic.utils import atomic_write
 
 
 def env_device(cfg: TrainConfig) -> torch.device:

@@ -34,9 +34,11 @@ import torch
 from polymimic import humanoid
 from polymimic import rotations as rot
 from polymimic.errors import UserError
-from polymimic.motion.clip import Clip, atomic_write, clip_from_qpos
+from polymimic.motion.clip import Clip, clip_from_qpos
 
 # v_mj = P @ v_smpl: (x_mj, y_mj, z_mj) = (z_smpl, x_smpl, y_smpl).
+from polymimic.utils import atomic_write
+
 P_SMPL_TO_MJ = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
 # The neutral SMPL template pelvis joint J0 (the root "offset" of humanoid.BODIES).
 PELVIS_TEMPLATE = np.array(humanoid.BODIES[0].offset_smpl, dtype=np.float64)

@@ -19,8 +19,6 @@ computes from the same qpos. Conventions (also written into each file's ``meta``
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -29,6 +27,7 @@ import numpy as np
 
 from polymimic import humanoid
 from polymimic.errors import UserError
+from polymimic.utils import atomic_write
 
 FORMAT_VERSION = 1
 CONTACT_HEIGHT = 0.03  # m
@@ -97,22 +96,6 @@ def _validate(clip: Clip, where: str) -> None:
             raise ClipError(f"{where}: {name} has shape {arr.shape}, expected {shape}")
         if arr.dtype != bool and not np.all(np.isfinite(arr)):
             raise ClipError(f"{where}: {name} holds NaN or inf")
-
-
-def atomic_write(path: Path, write) -> None:
-    """Call write(tmp_path) and move the result onto path; no partial file is ever left."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    try:
-        write(tmp)
-        os.chmod(tmp, 0o644)  # mkstemp creates 0600
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def save_clip(clip: Clip, path: str | Path) -> Path:

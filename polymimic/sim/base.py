@@ -141,3 +141,30 @@ class SimBackend(Protocol):
     def info(self) -> dict:
         """JSON-able description (backend, versions, SimConfig) for checkpoints."""
         ...
+
+
+BACKENDS = ("cpu", "warp")
+
+
+def make_sim(
+    num_envs: int,
+    config: SimConfig | None = None,
+    backend: str = "cpu",
+    device: str | None = None,
+    **kwargs,
+):
+    """A physics backend by name: ``"cpu"`` (mujoco.batch, float64) or ``"warp"`` (MuJoCo
+    Warp, float32, on ``device``: default ``cuda:<LOCAL_RANK>``). ``kwargs`` go to WarpSim."""
+    if backend == "cpu":
+        if device not in (None, "cpu"):
+            raise UserError(f"the cpu backend runs on device 'cpu', got '{device}'")
+        if kwargs:
+            raise UserError(f"the cpu backend takes no options {sorted(kwargs)}")
+        from polymimic.sim.cpu import CpuSim
+
+        return CpuSim(num_envs, config)
+    if backend == "warp":
+        from polymimic.sim.warp import WarpSim  # imports warp only when asked for
+
+        return WarpSim(num_envs, config, device=device, **kwargs)
+    raise UserError(f"unknown sim backend '{backend}' (choose from {', '.join(BACKENDS)})")

@@ -53,7 +53,6 @@ from polymimic.sim.cpu import _is_round, build_model
 log = logging.getLogger(__name__)
 Tensor = torch.Tensor
 
-BACKENDS = ("cpu", "warp")
 
 # Per-world buffer sizes. Measured on the CPU backend under random targets up to U(+-pi), with
 # humanoids lying on the floor: at most 23 contacts and 96 constraint rows (pyramidal cone,
@@ -413,25 +412,3 @@ class WarpSim(ConfigRates):
             log.warning("%d env(s) overflowed MuJoCo Warp buffers (%s; %d in total): raise "
                         "nconmax (%d) / njmax (%d)", k, ",".join(names), self.overflow_count,
                         self.nconmax, self.njmax)  # fmt: skip
-
-
-def make_sim(
-    num_envs: int,
-    config: SimConfig | None = None,
-    backend: str = "cpu",
-    device: str | None = None,
-    **kwargs,
-):
-    """A physics backend by name: ``"cpu"`` (mujoco.batch, float64) or ``"warp"`` (MuJoCo
-    Warp, float32, on ``device``: default ``cuda:<LOCAL_RANK>``). ``kwargs`` go to WarpSim."""
-    if backend == "cpu":
-        if device not in (None, "cpu"):
-            raise UserError(f"the cpu backend runs on device 'cpu', got '{device}'")
-        if kwargs:
-            raise UserError(f"the cpu backend takes no options {sorted(kwargs)}")
-        from polymimic.sim.cpu import CpuSim
-
-        return CpuSim(num_envs, config)
-    if backend == "warp":
-        return WarpSim(num_envs, config, device=device, **kwargs)
-    raise UserError(f"unknown sim backend '{backend}' (choose from {', '.join(BACKENDS)})")

@@ -60,7 +60,8 @@ import numpy as np  # noqa: E402
 
 from polymimic import humanoid  # noqa: E402
 from polymimic.errors import UserError  # noqa: E402
-from polymimic.motion.clip import Clip, atomic_write, clip_from_qpos  # noqa: E402
+from polymimic.motion.clip import Clip, clip_from_qpos  # noqa: E402
+from polymimic.utils import atomic_write  # noqa: E402
 
 NQ = humanoid.NQ  # 76
 DEFAULT_DISTANCE = 3.5  # m from the look-at point
