@@ -10,9 +10,9 @@ import pytest
 import torch
 
 from polymimic.errors import UserError
-from polymimic.learn.checkpoint import load_checkpoint
 from polymimic.learn.config import make_config
 from polymimic.learn.train import PPOTrainer
+from polymimic.policy.checkpoint import load_checkpoint
 from polymimic.sim.warp import cuda_available, warp_available
 
 needs_warp = pytest.mark.skipif(not warp_available(), reason="mujoco_warp is not installed")

@@ -22,7 +22,7 @@ def checkpoint(tmp_path_factory):
     with pytest.MonkeyPatch.context() as mp:
         mp.setenv("POLYMIMIC_DATA", str(root))
         path = make_checkpoint(tmp_path_factory.mktemp("run") / "run")
-        from polymimic.learn.checkpoint import load_checkpoint, save_checkpoint
+        from polymimic.policy.checkpoint import load_checkpoint, save_checkpoint
 
         data = load_checkpoint(path)
         last = max(k for k in data["actor"] if k.startswith("net.") and k.endswith(".weight"))
@@ -81,7 +81,7 @@ def test_check_onnx_drives_the_humanoid_within_1e5(checkpoint, tmp_path):
     assert result["diverged_steps"] == 0  # so every observation was a real one
 
     # a different network fails the check
-    from polymimic.learn.checkpoint import load_checkpoint, save_checkpoint
+    from polymimic.policy.checkpoint import load_checkpoint, save_checkpoint
 
     data = load_checkpoint(checkpoint)
     data["actor"]["normalizer.mean"] = data["actor"]["normalizer.mean"] + 0.5

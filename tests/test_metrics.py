@@ -3,7 +3,7 @@
 import pytest
 import torch
 
-from polymimic.eval import metrics as M
+from polymimic.env import metrics as M
 
 
 def test_gt_err_is_mean_over_bodies_of_l2():

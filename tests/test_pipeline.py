@@ -194,7 +194,7 @@ def test_finetune_cli_takes_the_students_env_and_policy_and_keeps_set_overrides(
     assert cfg["freeze_actor_normalizer"] is True
     import torch
 
-    from polymimic.learn.checkpoint import load_checkpoint
+    from polymimic.policy.checkpoint import load_checkpoint
 
     before = load_checkpoint(student)["actor"]
     after = load_checkpoint(run / "checkpoints" / "last.pt")["actor"]

@@ -2,8 +2,8 @@ import math
 
 import torch
 
-from polymimic.learn.networks import Actor, Critic, ObsNormalizer, gaussian_log_prob
 from polymimic.learn.ppo import PPO, PPOConfig, RolloutBuffer, compute_gae
+from polymimic.policy.networks import Actor, Critic, ObsNormalizer, gaussian_log_prob
 
 
 def test_gae_hand_computed_with_truncation_and_termination():
@@ -86,8 +86,8 @@ def test_ppo_update_improves_a_bandit():
 def test_critic_warmup_holds_the_actor():
     import torch
 
-    from polymimic.learn.networks import Actor, Critic
     from polymimic.learn.ppo import PPO, PPOConfig, RolloutBuffer
+    from polymimic.policy.networks import Actor, Critic
 
     torch.manual_seed(0)
     actor, critic = Actor(6, 2, (16,), "relu", 0.1, 0.01), Critic(6, (16,), "relu")

@@ -237,9 +237,9 @@ def test_make_sim_and_device_errors():
 
 
 def test_backend_warp_trains_the_walk_expert_for_a_few_epochs_on_cpu(tmp_path):
-    from polymimic.learn.checkpoint import load_checkpoint
     from polymimic.learn.config import make_config
     from polymimic.learn.train import PPOTrainer
+    from polymimic.policy.checkpoint import load_checkpoint
 
     env = {"backend": "warp", "device": "cpu"}
     cfg = make_config("tiny", ["max_iterations=3"], clips=("walk",), env=env)

@@ -12,9 +12,9 @@ import pytest
 import torch
 
 from polymimic.cli import main
-from polymimic.learn.checkpoint import FORMAT, load_checkpoint
 from polymimic.learn.config import make_config
 from polymimic.learn.train import PPOTrainer
+from polymimic.policy.checkpoint import FORMAT, load_checkpoint
 
 TINY = ["--preset", "tiny"]
 

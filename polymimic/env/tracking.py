@@ -25,11 +25,11 @@ from dataclasses import asdict, dataclass, field, fields
 import torch
 
 from polymimic import humanoid
+from polymimic.env import metrics as M
 from polymimic.env import observations as O
 from polymimic.env import rewards as R
 from polymimic.env import terminations as T
 from polymimic.errors import UserError
-from polymimic.eval import metrics as M
 from polymimic.rotations import quat_to_matrix
 from polymimic.sim.base import SimConfig
 

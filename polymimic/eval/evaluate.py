@@ -15,7 +15,7 @@ from pathlib import Path
 import torch
 
 from polymimic import humanoid
-from polymimic.eval.metrics import FAIL_THRESHOLD
+from polymimic.env.metrics import FAIL_THRESHOLD
 from polymimic.utils import atomic_write
 
 
@@ -81,9 +81,9 @@ def load_actor(checkpoint: str | Path):
     from polymimic.env.observations import obs_layout
     from polymimic.env.tracking import TrackingEnvConfig
     from polymimic.errors import UserError
-    from polymimic.learn.checkpoint import load_checkpoint, summarize_layout
     from polymimic.learn.config import config_from_dict
     from polymimic.learn.train import build_actor
+    from polymimic.policy.checkpoint import load_checkpoint, summarize_layout
 
     data = load_checkpoint(checkpoint)
     cfg = config_from_dict(data["config"])

@@ -11,15 +11,7 @@ from dataclasses import asdict, dataclass, field, fields, is_dataclass
 
 from polymimic.errors import UserError
 from polymimic.learn.ppo import PPOConfig
-
-
-@dataclass
-class PolicyConfig:
-    actor_hidden: tuple[int, ...] = (1024, 512)
-    critic_hidden: tuple[int, ...] = (1024, 512)
-    activation: str = "relu"
-    action_std: float = 0.055  # fixed; PM2 logstd -2.9
-    init_output_scale: float = 0.01
+from polymimic.policy.networks import PolicyConfig
 
 
 @dataclass

@@ -23,9 +23,7 @@ from tqdm import tqdm
 from polymimic import humanoid
 from polymimic.errors import UserError
 from polymimic.learn import distributed
-from polymimic.learn.checkpoint import load_checkpoint, save_checkpoint
-from polymimic.learn.config import PolicyConfig, TrainConfig, _merge, config_to_dict, parse_override
-from polymimic.learn.networks import Actor, gaussian_log_prob
+from polymimic.learn.config import TrainConfig, _merge, config_to_dict, parse_override
 from polymimic.learn.train import (
     MetricsLog,
     _to_cpu,
@@ -37,6 +35,8 @@ from polymimic.learn.train import (
     record_best,
     restore_progress,
 )
+from polymimic.policy.checkpoint import load_checkpoint, save_checkpoint
+from polymimic.policy.networks import Actor, PolicyConfig, gaussian_log_prob
 from polymimic.utils import atomic_write
 
 

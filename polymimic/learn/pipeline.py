@@ -94,7 +94,7 @@ def release_run(run: Path, out_dir: Path, slug: str) -> Path:
     in ``out_dir/runs/<slug>/``: what Table 1 is evaluated from and its plots are drawn from."""
     import shutil
 
-    from polymimic.learn.checkpoint import slim_checkpoint
+    from polymimic.policy.checkpoint import slim_checkpoint
 
     ckpt = slim_checkpoint(run / "checkpoints" / "best.pt", out_dir / "checkpoints" / f"{slug}.pt")
     logs = out_dir / "runs" / slug

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import torch
 
 from polymimic.learn import distributed
-from polymimic.learn.networks import Actor, Critic, ObsNormalizer
+from polymimic.policy.networks import Actor, Critic, ObsNormalizer
 
 
 @dataclass

@@ -18,7 +18,6 @@ from tqdm import tqdm
 
 from polymimic.errors import UserError
 from polymimic.learn import distributed
-from polymimic.learn.checkpoint import load_checkpoint, save_checkpoint
 from polymimic.learn.config import (
     TrainConfig,
     _merge,
@@ -26,8 +25,9 @@ from polymimic.learn.config import (
     config_to_dict,
     parse_override,
 )
-from polymimic.learn.networks import Actor, Critic, gaussian_log_prob
 from polymimic.learn.ppo import PPO, RolloutBuffer
+from polymimic.policy.checkpoint import load_checkpoint, save_checkpoint
+from polymimic.policy.networks import Actor, Critic, gaussian_log_prob
 from polymimic.utils import atomic_write
 
 

@@ -120,7 +120,7 @@ def rollout_policy(checkpoint, clip, seconds: float | None = None) -> dict:
     The clip's last control step ends the episode (truncation) and the env resets itself, so
     the state after that step is not recorded as a frame; its gt_err counts in the summary.
     """
-    from polymimic.eval.metrics import FAIL_THRESHOLD
+    from polymimic.env.metrics import FAIL_THRESHOLD
 
     policy = load_policy(checkpoint)
     clip = as_clip(clip)

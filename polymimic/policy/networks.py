@@ -8,13 +8,21 @@ is self-contained.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import torch
 from torch import nn
 
-from polymimic.learn import distributed
-
 ACTIVATIONS = {"relu": nn.ReLU, "elu": nn.ELU, "tanh": nn.Tanh, "silu": nn.SiLU}
+
+
+@dataclass
+class PolicyConfig:
+    actor_hidden: tuple[int, ...] = (1024, 512)
+    critic_hidden: tuple[int, ...] = (1024, 512)
+    activation: str = "relu"
+    action_std: float = 0.055  # fixed; PM2 logstd -2.9
+    init_output_scale: float = 0.01
 
 
 def mlp(in_dim: int, hidden: tuple[int, ...], out_dim: int, activation: str = "relu") -> nn.Module:
@@ -48,7 +56,7 @@ class ObsNormalizer(nn.Module):
         x = x.reshape(-1, x.shape[-1]).double()
         # [count, sum, sum of squares], merged across data-parallel ranks
         moments = torch.cat([x.new_tensor([x.shape[0]]), x.sum(0), (x * x).sum(0)])
-        if distributed.world_size() > 1:
+        if torch.distributed.is_available() and torch.distributed.is_initialized():
             torch.distributed.all_reduce(moments)
         n = moments[0].item()
         if n == 0:
