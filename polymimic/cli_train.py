@@ -43,10 +43,12 @@ def _cmd_train_expert(args) -> None:
     if args.resume:
         trainer = PPOTrainer(None, run, resume=True, overrides=args.set)
     else:
-        overrides = [*(["env.backend=" + args.backend] if args.backend else []), *args.set]
+        overrides = [
+            *([f"env.backend={args.backend}"] if args.backend else []),
+            *([f"seed={args.seed}"] if args.seed is not None else []),
+            *args.set,
+        ]
         cfg = make_config(args.preset, overrides, clips=tuple(_check_clips([args.clip])))
-        if args.seed is not None:
-            cfg.seed = args.seed
         trainer = PPOTrainer(cfg, run, kind="expert")
     summary = trainer.train()
     print(json.dumps(summary, indent=2))
@@ -68,8 +70,9 @@ def _cmd_eval(args) -> None:
 
 def _cmd_train_unified(args) -> None:
     """train scratch / train finetune: PPO on all clips (stage 3 and its baseline)."""
+    from polymimic.configs import apply_overrides, merge
     from polymimic.dataset import PAPER_CLIPS
-    from polymimic.learn.config import _merge, make_config, parse_override
+    from polymimic.learn.config import make_config
     from polymimic.learn.train import PPOTrainer
 
     kind = args.train_command
@@ -84,11 +87,9 @@ def _cmd_train_unified(args) -> None:
             from polymimic.eval.evaluate import load_actor
 
             _, student_cfg, _ = load_actor(init)  # validates the file first
-            cfg.policy = student_cfg.policy
-            cfg.env = student_cfg.env
-            cfg.freeze_actor_normalizer = True
-            for text in args.set:  # --set still wins (e.g. env.backend=warp)
-                cfg = _merge(cfg, parse_override(text), f"--set {text}")
+            student = {"policy": student_cfg.policy, "env": student_cfg.env}
+            cfg = merge(cfg, {**student, "freeze_actor_normalizer": True})
+            cfg = apply_overrides(cfg, args.set)  # --set still wins (e.g. env.backend=warp)
         summary = PPOTrainer(cfg, run, init_checkpoint=init, kind=kind).train()
     print(json.dumps(summary, indent=2))
 
@@ -116,8 +117,8 @@ def _parse_experts(items: list[str], clips: list[str], experts_dir: str) -> dict
 
 def _cmd_train_distill(args) -> None:
     from polymimic.dataset import PAPER_CLIPS
-    from polymimic.learn.config import _merge, parse_override
-    from polymimic.learn.distill import DISTILL_PRESETS, DistillConfig, DistillTrainer
+    from polymimic.learn.config import make_distill_config
+    from polymimic.learn.distill import DistillTrainer
 
     if args.resume:
         if not args.run:
@@ -126,15 +127,14 @@ def _cmd_train_distill(args) -> None:
         print(json.dumps(summary, indent=2))
         return
     clips = _check_clips(args.clips or PAPER_CLIPS)
-    if args.preset not in DISTILL_PRESETS:
-        raise UserError(f"unknown preset '{args.preset}' (choose from {list(DISTILL_PRESETS)})")
-    cfg = _merge(DistillConfig(), DISTILL_PRESETS[args.preset], f"preset {args.preset}")
-    cfg.clips = tuple(clips)
-    cfg.experts = _parse_experts(args.expert, clips, args.experts_dir)
+    fields = {
+        "clips": tuple(clips),
+        "experts": _parse_experts(args.expert, clips, args.experts_dir),
+    }
     if args.dagger_ratio is not None:
-        cfg.dagger_ratio = args.dagger_ratio
-    for text in args.set:
-        cfg = _merge(cfg, parse_override(text), f"--set {text}")
+        fields["dagger_ratio"] = args.dagger_ratio
+    cfg = make_distill_config(args.preset, args.set, **fields)
+    cfg.validate()
     summary = DistillTrainer(cfg, Path(args.run or "runs/distill")).train()
     print(json.dumps(summary, indent=2))
 
@@ -159,6 +159,7 @@ def _cmd_pipeline(args) -> None:
         seeds=args.seeds,
         jobs=args.jobs,
         threads=args.threads,
+        overrides=args.set,
     )
     print(Path(args.out, "table1.md").read_text())
     print(f"wall time {result['wall_s']:.0f} s; wrote {', '.join(result['files'])}")
@@ -202,6 +203,38 @@ def _cmd_plot(args) -> None:
     print(f"wrote {out}")
 
 
+def _cmd_config(args) -> None:
+    """Every field of a preset (after --set): path, type, value, allowed range and doc."""
+    from polymimic.configs import apply_overrides, describe, to_dict
+    from polymimic.learn.config import DISTILL_PRESETS, TRAIN_PRESETS
+    from polymimic.learn.pipeline import PIPELINE_PRESETS
+
+    presets = {"train": TRAIN_PRESETS, "distill": DISTILL_PRESETS, "pipeline": PIPELINE_PRESETS}
+    table = presets[args.kind]
+    if args.preset not in table:
+        raise UserError(f"unknown {args.kind} preset '{args.preset}' (choose from {list(table)})")
+    cfg = apply_overrides(table[args.preset], args.set)
+    if args.json:
+        print(json.dumps(to_dict(cfg), indent=2))
+        return
+    rows = describe(cfg)
+    width = max(len(r["field"]) for r in rows)
+    for r in rows:
+        value = json.dumps(r["value"]) if not isinstance(r["value"], str) else r["value"]
+        rng = f"  [{r['range']}]" if r["range"] else ""
+        print(f"{r['field']:<{width}}  {r['type']:<16} {value:<14}{rng}  {r['doc']}".rstrip())
+
+
+def _add_set(parser, example: str = "e.g. --set ppo.actor_lr=1e-4 --set env.reward.w_gp=0.6"):
+    parser.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="FIELD=VALUE",
+        help=f"override a config field ({example}); `polymimic config` lists every field",
+    )
+
+
 def add_commands(sub) -> None:
     t = sub.add_parser("train", help="train policies (stage 1 experts, stage 2/3 unified)")
     tsub = t.add_subparsers(dest="train_command", required=True)
@@ -211,13 +244,7 @@ def add_commands(sub) -> None:
     te.add_argument("--run", help="run folder (default runs/expert_<clip>)")
     te.add_argument("--resume", action="store_true", help="continue the run in --run")
     te.add_argument("--seed", type=int)
-    te.add_argument(
-        "--set",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override a config field, e.g. --set ppo.actor_lr=1e-4",
-    )
+    _add_set(te)
     te.add_argument("--backend", choices=["cpu", "warp"], help="physics backend (env.backend)")
     te.set_defaults(func=_cmd_train_expert)
 
@@ -232,7 +259,7 @@ def add_commands(sub) -> None:
         tu.add_argument("--preset", default="cpu")
         tu.add_argument("--run")
         tu.add_argument("--resume", action="store_true")
-        tu.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+        _add_set(tu)
         tu.set_defaults(func=_cmd_train_unified)
 
     td = tsub.add_parser("distill", help="stage 2: BC warm-up then DAgger into one student")
@@ -243,7 +270,7 @@ def add_commands(sub) -> None:
     td.add_argument("--preset", default="cpu", help="cpu | paper | smoke")
     td.add_argument("--run")
     td.add_argument("--resume", action="store_true", help="continue the run in --run")
-    td.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    _add_set(td, "e.g. --set lr=1e-4 --set env.start_prob=0.5")
     td.set_defaults(func=_cmd_train_distill)
 
     pl = sub.add_parser("pipeline", help="stages 1-3 and the baseline, then Table 1")
@@ -260,7 +287,15 @@ def add_commands(sub) -> None:
         help="trainings at once, each in its own process with cpu_count/jobs threads",
     )
     pl.add_argument("--threads", type=int, default=0, help="threads per training (0: auto)")
+    _add_set(pl, "e.g. --set distill.lr=1e-4 --set finetune.ppo.actor_lr=1e-5")
     pl.set_defaults(func=_cmd_pipeline)
+
+    c = sub.add_parser("config", help="every config field with its type, default and range")
+    c.add_argument("kind", choices=["train", "distill", "pipeline"], nargs="?", default="train")
+    c.add_argument("--preset", default="cpu", help="show this preset's values")
+    _add_set(c)
+    c.add_argument("--json", action="store_true", help="the resolved config as JSON")
+    c.set_defaults(func=_cmd_config)
 
     e = sub.add_parser("eval", help="evaluate a checkpoint: per-clip gt_err and success")
     e.add_argument("--checkpoint", required=True)

@@ -109,16 +109,20 @@ def test_gpu_trained_checkpoint_evaluates_and_plays_on_cpu(tmp_path):
 
 @needs_warp
 def test_distillation_on_the_warp_backend_keeps_tensors_on_its_device(tmp_path):
-    from polymimic.learn.config import _merge
-    from polymimic.learn.distill import DISTILL_PRESETS, DistillConfig, DistillTrainer
+    from polymimic.learn.config import make_distill_config
+    from polymimic.learn.distill import DistillTrainer
 
     experts = {}
     for clip in ("walk", "swing"):
         PPOTrainer(make_config("tiny", clips=(clip,)), tmp_path / clip, show_progress=False).train()
         experts[clip] = str(tmp_path / clip / "checkpoints" / "best.pt")
-    cfg = _merge(DistillConfig(), DISTILL_PRESETS["smoke"], "smoke")
-    cfg.clips, cfg.experts, cfg.dagger_ratio = ("walk", "swing"), experts, 0.5
-    cfg.env = {**cfg.env, "backend": "warp", "device": "cpu"}
+    cfg = make_distill_config(
+        "smoke",
+        clips=("walk", "swing"),
+        experts=experts,
+        dagger_ratio=0.5,
+        env={"backend": "warp", "device": "cpu"},
+    )
     trainer = DistillTrainer(cfg, tmp_path / "d", show_progress=False)
     assert trainer.train()["iteration"] == 2
     assert trainer.env.sim_info["backend"].startswith("mujoco_warp")

@@ -7,8 +7,8 @@ import pytest
 
 from polymimic.cli import main
 from polymimic.errors import UserError
-from polymimic.learn.config import _merge, make_config
-from polymimic.learn.distill import DISTILL_PRESETS, DistillConfig, DistillTrainer, ExpertBank
+from polymimic.learn.config import make_config, make_distill_config
+from polymimic.learn.distill import DistillTrainer, ExpertBank
 from polymimic.learn.train import PPOTrainer
 
 
@@ -23,11 +23,10 @@ def experts(tmp_path_factory):
 
 
 def _smoke_cfg(experts, ratio):
-    cfg = _merge(DistillConfig(), DISTILL_PRESETS["smoke"], "smoke")
-    cfg.clips = ("walk", "swing")
-    cfg.experts = {k: str(v) for k, v in experts.items()}
-    cfg.dagger_ratio = ratio
-    return cfg
+    experts = {k: str(v) for k, v in experts.items()}
+    return make_distill_config(
+        "smoke", clips=("walk", "swing"), experts=experts, dagger_ratio=ratio
+    )
 
 
 def test_expert_bank_routes_each_row_to_its_clip_expert(experts):
@@ -158,18 +157,16 @@ def test_distill_lr_decays_linearly_over_the_budget(tmp_path, experts):
 
 
 def test_pipeline_reuses_finished_runs_and_refuses_a_changed_config(tmp_path, experts):
+    from polymimic.configs import merge
     from polymimic.learn.pipeline import PIPELINE_PRESETS, Job, run_job
 
-    pp = PIPELINE_PRESETS["smoke"]
-    cfg = make_config(pp.ppo_preset, clips=("walk",))
+    cfg = merge(PIPELINE_PRESETS["smoke"].scratch, {"clips": ("walk",)})
     job = Job("scratch", "scratch", cfg, tmp_path / "scratch")
     first = run_job(job)
     mtime = (tmp_path / "scratch" / "checkpoints" / "last.pt").stat().st_mtime_ns
     assert run_job(job, threads=1) == first  # reused (thread counts do not matter)
     assert (tmp_path / "scratch" / "checkpoints" / "last.pt").stat().st_mtime_ns == mtime
-    changed = Job(
-        "scratch", "scratch", make_config(pp.ppo_preset, ["seed=3"], clips=("walk",)), job.run
-    )
+    changed = Job("scratch", "scratch", merge(cfg, {"seed": 3}), job.run)
     with pytest.raises(UserError, match="different configuration"):
         run_job(changed)
     # a partial run (checkpoint, no summary) is resumed, not refused or restarted

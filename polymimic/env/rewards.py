@@ -24,24 +24,28 @@ from dataclasses import asdict, dataclass
 
 import torch
 
+from polymimic.configs import Config, param
+
 Tensor = torch.Tensor
 
 TERMS = ("gp", "gr", "rh", "jv", "jav", "energy")
 
 
 @dataclass(frozen=True)
-class RewardConfig:
-    w_gp: float = 0.5
-    c_gp: float = -100.0
-    w_gr: float = 0.3
-    c_gr: float = -10.0
-    w_rh: float = 0.2
-    c_rh: float = -100.0
-    w_jv: float = 0.1
-    c_jv: float = -0.5
-    w_jav: float = 0.1
-    c_jav: float = -0.1
-    w_energy: float = 1.0e-5
+class RewardConfig(Config):
+    """Weights ``w_k`` (>= 0) and error scales ``c_k`` (< 0) of the terms above."""
+
+    w_gp: float = param(0.5, "weight of the global body-position term", ge=0)
+    c_gp: float = param(-100.0, "scale of the position error (1/m^2)", lt=0)
+    w_gr: float = param(0.3, "weight of the global body-rotation term", ge=0)
+    c_gr: float = param(-10.0, "scale of the rotation error (1/rad^2)", lt=0)
+    w_rh: float = param(0.2, "weight of the root-height term", ge=0)
+    c_rh: float = param(-100.0, "scale of the root-height error (1/m^2)", lt=0)
+    w_jv: float = param(0.1, "weight of the body linear-velocity term", ge=0)
+    c_jv: float = param(-0.5, "scale of the velocity error (s^2/m^2)", lt=0)
+    w_jav: float = param(0.1, "weight of the body angular-velocity term", ge=0)
+    c_jav: float = param(-0.1, "scale of the angular-velocity error (s^2/rad^2)", lt=0)
+    w_energy: float = param(1.0e-5, "weight of the energy penalty (per W)", ge=0)
 
     def weights(self) -> dict[str, float]:
         return {t: getattr(self, f"w_{t}") for t in TERMS}

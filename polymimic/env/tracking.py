@@ -20,18 +20,19 @@ from __future__ import annotations
 
 import math
 from contextlib import contextmanager
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import dataclass, fields
 
 import torch
 
 from polymimic import humanoid
+from polymimic.configs import Config, from_dict, param, to_dict
 from polymimic.env import metrics as M
 from polymimic.env import observations as O
 from polymimic.env import rewards as R
 from polymimic.env import terminations as T
 from polymimic.errors import UserError
 from polymimic.rotations import quat_to_matrix
-from polymimic.sim.base import SimConfig
+from polymimic.sim.base import BACKENDS, SimConfig
 
 Tensor = torch.Tensor
 
@@ -40,77 +41,42 @@ DRIVES = ("policy", "reference")
 
 
 @dataclass
-class TrackingEnvConfig:
-    """Every environment default lives here. Nested ``sim``/``reward`` accept dicts too."""
+class TrackingEnvConfig(Config):
+    """Every environment default lives here; ``sim`` and ``reward`` are nested sections."""
 
-    num_future: int = 2  # K future target frames in the observation (PM2 single-clip: 2)
+    num_future: int = param(2, "K future target frames in the observation (PM2: 2)", ge=0)
     # "absolute": PD target = action_scale * clip(a, -1, 1), as PM2 (pi * a, offset 0 for SMPL's
     #   +-180 deg limits, sampled actions clamped); not PM3's pi * tanh(a): the policy bounds
     #   its own mean (tanh or a bounds loss) and the env only clamps.
     # "residual": PD target = reference dof_pos at t + dt + residual_scale * clip(a, -1, 1)
-    action_mode: str = "absolute"
-    action_scale: float = math.pi  # rad per unit action, absolute mode
-    residual_scale: float = 0.5  # rad per unit action, residual mode
-    action_clip: float = 1.0  # actions are clamped to [-action_clip, action_clip]
-    early_termination: bool = True
-    termination_threshold: float = 0.25  # m, max per-body error (PM2 flat ground)
-    grace_steps: int = 5  # steps after a reset without termination or energy penalty
-    start_prob: float = 0.2  # share of resets at t = 0 (the rest uniform in the clip)
-    drive: str = "policy"  # "reference": the state is set from the clip every step (checks)
-    spawn_spacing: float = 0.0  # m; > 0 spreads envs on an xy grid (offsets, removed again)
-    spawn_jitter: float = 0.0  # m; uniform random xy offset added at every reset
-    seed: int = 0
-    # torch threads for the env's own tensor work (restored afterwards; 0: leave as is). One
-    # thread is faster here: the kernels are small, and a second thread that the OS or the
+    action_mode: str = param("absolute", "PD target rule", choices=ACTION_MODES)
+    action_scale: float = param(math.pi, "rad per unit action, absolute mode", gt=0)
+    residual_scale: float = param(0.5, "rad per unit action, residual mode", gt=0)
+    action_clip: float = param(1.0, "actions are clamped to [-action_clip, action_clip]", gt=0)
+    early_termination: bool = param(True, "end an episode when the error passes the threshold")
+    termination_threshold: float = param(0.25, "m, max per-body error (PM2 flat ground)", gt=0)
+    grace_steps: int = param(5, "steps after a reset without termination or energy term", ge=0)
+    start_prob: float = param(0.2, "share of resets at t = 0 (the rest uniform)", ge=0, le=1)
+    drive: str = param("policy", "'reference': state set from the clip (checks)", choices=DRIVES)
+    spawn_spacing: float = param(0.0, "m; > 0 spreads envs on an xy grid", ge=0)
+    spawn_jitter: float = param(0.0, "m; uniform random xy offset at every reset", ge=0)
+    seed: int = param(0, "random seed of resets (a training run sets it from its own seed)")
+    # One thread is faster here: the kernels are small, and a second thread that the OS or the
     # simulator's pool preempts stalls every parallel region (2-10x slower on a busy box).
-    torch_threads: int = 1
-    backend: str = "cpu"  # physics: "cpu" (mujoco.batch, float64) or "warp" (MuJoCo Warp, fp32)
-    device: str | None = None  # warp only: "cpu" or "cuda:K" (default cuda:<LOCAL_RANK>)
-    sim: SimConfig = field(default_factory=SimConfig)
-    reward: R.RewardConfig = field(default_factory=R.RewardConfig)
-
-    def __post_init__(self):
-        if isinstance(self.sim, dict):
-            self.sim = SimConfig.from_dict(self.sim)
-        if isinstance(self.reward, dict):
-            try:
-                self.reward = R.RewardConfig(**self.reward)
-            except TypeError as e:
-                raise UserError(f"bad reward config: {e}") from None
-        if self.action_mode not in ACTION_MODES:
-            raise UserError(f"action_mode must be one of {ACTION_MODES}, got '{self.action_mode}'")
-        if self.drive not in DRIVES:
-            raise UserError(f"drive must be one of {DRIVES}, got '{self.drive}'")
-        if int(self.num_future) != self.num_future or self.num_future < 0:
-            raise UserError(f"num_future must be an integer >= 0, got {self.num_future}")
-        if not 0.0 <= self.start_prob <= 1.0:
-            raise UserError(f"start_prob must be in [0, 1], got {self.start_prob}")
-        if self.grace_steps < 0:
-            raise UserError(f"grace_steps must be >= 0, got {self.grace_steps}")
-        if not self.termination_threshold > 0:
-            raise UserError(f"termination_threshold must be > 0, got {self.termination_threshold}")
-        for name in ("action_scale", "residual_scale", "action_clip"):
-            if not getattr(self, name) > 0:
-                raise UserError(f"{name} must be > 0, got {getattr(self, name)}")
-        if self.spawn_spacing < 0 or self.spawn_jitter < 0:
-            raise UserError("spawn_spacing and spawn_jitter must be >= 0")
-        if self.backend not in ("cpu", "warp"):
-            raise UserError(f"backend must be 'cpu' or 'warp', got '{self.backend}'")
-        if self.torch_threads < 0:
-            raise UserError(f"torch_threads must be >= 0, got {self.torch_threads}")
+    torch_threads: int = param(1, "torch threads for the env's tensor work (0: as is)", ge=0)
+    backend: str = param(
+        "cpu", "physics: mujoco.batch (cpu, float64) or MuJoCo Warp", choices=BACKENDS
+    )
+    device: str | None = param(None, "warp only: 'cpu' or 'cuda:K' (default cuda:<LOCAL_RANK>)")
+    sim: SimConfig = param(factory=SimConfig)
+    reward: R.RewardConfig = param(factory=R.RewardConfig)
 
     def to_dict(self) -> dict:
-        d = asdict(self)
-        d["sim"] = self.sim.to_dict()
-        return d
+        return to_dict(self)
 
     @classmethod
     def from_dict(cls, d: dict) -> TrackingEnvConfig:
-        names = {f.name for f in fields(cls)}
-        unknown = set(d) - names
-        if unknown:
-            raise UserError(f"unknown env config field(s) {sorted(unknown)}")
-        return cls(**d)
+        return from_dict(cls, d)
 
 
 @dataclass

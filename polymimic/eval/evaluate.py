@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import copy
 import csv
+import dataclasses
 import json
 from pathlib import Path
 
@@ -79,7 +80,6 @@ def _on_device(actor, device: torch.device):
 def load_actor(checkpoint: str | Path):
     """The actor of a checkpoint, after checking its layout against this code's environment."""
     from polymimic.env.observations import obs_layout
-    from polymimic.env.tracking import TrackingEnvConfig
     from polymimic.errors import UserError
     from polymimic.learn.config import config_from_dict
     from polymimic.learn.train import build_actor
@@ -87,7 +87,7 @@ def load_actor(checkpoint: str | Path):
 
     data = load_checkpoint(checkpoint)
     cfg = config_from_dict(data["config"])
-    expected = obs_layout(TrackingEnvConfig.from_dict(cfg.env).num_future)
+    expected = obs_layout(cfg.env.num_future)
     if data["obs_layout"] != expected:
         raise UserError(
             f"{checkpoint}: observation layout differs from this environment's "
@@ -106,9 +106,10 @@ def evaluate_checkpoint(
     or "warp"; default: the one it trained on), e.g. "cpu" for a CUDA-trained policy on a
     machine without a GPU."""
     actor, cfg, data = load_actor(checkpoint)
-    if backend is not None and backend != cfg.env.get("backend", "cpu"):
-        env = {k: v for k, v in cfg.env.items() if k != "device"}
-        cfg.env = {**env, "backend": backend}
+    if backend is not None and backend != cfg.env.backend:
+        cfg = dataclasses.replace(
+            cfg, env=dataclasses.replace(cfg.env, backend=backend, device=None)
+        )
     results = evaluate_actor(actor, cfg, clips)
     results["checkpoint"] = str(checkpoint)
     results["kind"] = data.get("kind", "")

@@ -1,142 +1,222 @@
-"""Training configs: dataclasses with one place for defaults, named presets, CLI overrides.
+"""What a run records: the training, distillation and pipeline configs, and their presets.
 
-Presets are plain data (nested dicts) applied on top of the dataclass defaults; ``--set a.b=v``
-overrides any field. The resolved config is stored in every checkpoint and run folder.
+Every config is a typed dataclass (:mod:`polymimic.configs`): nested sections (``env``,
+``env.sim``, ``env.reward``, ``policy``, ``ppo``) merge field by field, and every value is
+converted to its field's type and checked against its range, or refused with one line.
+Presets are values of the same dataclasses; ``--set FIELD=VALUE`` overrides any field. The
+resolved config is stored in every checkpoint and run folder (``config.json``).
 """
 
 from __future__ import annotations
 
-import ast
-from dataclasses import asdict, dataclass, field, fields, is_dataclass
+from dataclasses import dataclass, replace
 
+from polymimic.configs import Config, apply_overrides, from_dict, merge, param, to_dict
+from polymimic.env.tracking import TrackingEnvConfig
 from polymimic.errors import UserError
 from polymimic.learn.ppo import PPOConfig
 from polymimic.policy.networks import PolicyConfig
 
 
 @dataclass
-class TrainConfig:
-    clips: tuple[str, ...] = ("walk",)
-    num_envs: int = 4096
-    max_iterations: int = 5000
-    max_samples: int = 0  # stop after this many env samples (0: no limit)
-    max_minutes: float = 0.0  # stop after this wall time (0: no limit)
-    eval_every: int = 50  # iterations
-    save_every: int = 25  # iterations
-    stop_on_success: bool = False  # stop once eval success == 1 and gt_err <= target_gt_err
-    target_gt_err: float = 0.06
-    seed: int = 0
-    threads: int = 0  # torch threads (0: leave torch's default)
-    # keep the actor's observation statistics fixed: a fine-tuned (distilled) network was fitted
-    # to them, and re-estimating them on its own rollouts shifts every input it sees
-    freeze_actor_normalizer: bool = False
-    env: dict = field(default_factory=dict)  # TrackingEnvConfig overrides
-    policy: PolicyConfig = field(default_factory=PolicyConfig)
-    ppo: PPOConfig = field(default_factory=PPOConfig)
+class TrainConfig(Config):
+    """A PPO run: a stage-1 expert, a stage-3 fine-tune or the from-scratch baseline."""
+
+    clips: tuple[str, ...] = param(("walk",), "clip names of the dataset spec")
+    num_envs: int = param(4096, "parallel environments", ge=1)
+    max_iterations: int = param(5000, "stop after this many iterations", ge=1)
+    max_samples: int = param(0, "stop after this many env samples (0: no limit)", ge=0)
+    max_minutes: float = param(0.0, "stop after this wall time (0: no limit)", ge=0)
+    eval_every: int = param(50, "iterations between evaluations", ge=1)
+    save_every: int = param(25, "iterations between checkpoints", ge=1)
+    stop_on_success: bool = param(False, "stop once success == 1 and gt_err <= target_gt_err")
+    target_gt_err: float = param(0.06, "m, the gt_err that stop_on_success asks for", gt=0)
+    seed: int = param(0, "seed of the weights, the actions and the environment's resets", ge=0)
+    threads: int = param(0, "torch threads (0: leave torch's default)", ge=0)
+    # a fine-tuned (distilled) network was fitted to its observation statistics; re-estimating
+    # them on its own rollouts shifts every input it sees
+    freeze_actor_normalizer: bool = param(False, "keep the actor's observation statistics")
+    env: TrackingEnvConfig = param(factory=TrackingEnvConfig)
+    policy: PolicyConfig = param(factory=PolicyConfig)
+    ppo: PPOConfig = param(factory=PPOConfig)
+
+    def check(self) -> None:
+        _check_common(self)
 
 
-# Named presets. "paper": the paper's scale and the anchors' (PM2) hyperparameters.
-# "cpu": what learned fastest per wall-clock second on the 2-core machine (see the issue notes).
-# "tiny": for tests.
-PRESETS: dict[str, dict] = {
-    "paper": {
-        "num_envs": 4096,
-        "max_iterations": 5000,
-        "env": {"action_mode": "absolute", "num_future": 2},
-        "policy": {"actor_hidden": (1024, 512), "critic_hidden": (1024, 512)},
-        "ppo": {
-            "horizon": 32,
-            "epochs": 1,
-            "minibatches": 8,
-            "actor_lr": 2e-5,
-            "critic_lr": 1e-4,
-            "max_grad_norm": 50.0,
-            "bounds_coef": 10.0,
-        },
-    },
-    "cpu": {
-        "num_envs": 512,
-        "max_iterations": 100000,
-        "max_samples": 10_000_000,
-        "max_minutes": 60.0,
-        "eval_every": 20,
-        "save_every": 10,
-        "stop_on_success": True,
-        "env": {"action_mode": "residual", "num_future": 2},
-        "policy": {"actor_hidden": (512, 256), "critic_hidden": (512, 256), "action_std": 0.1},
-        "ppo": {
-            "horizon": 16,
-            "epochs": 3,
-            "minibatches": 4,
-            "actor_lr": 1e-4,
-            "critic_lr": 3e-4,
-            "max_grad_norm": 1.0,
-            "gamma": 0.95,
-        },
-    },
-    "tiny": {
-        "num_envs": 8,
-        "max_iterations": 2,
-        "eval_every": 1,
-        "save_every": 1,
-        "env": {"num_future": 1},
-        "policy": {"actor_hidden": (32,), "critic_hidden": (32,)},
-        "ppo": {"horizon": 4, "epochs": 1, "minibatches": 2},
-    },
+@dataclass
+class DistillConfig(Config):
+    """Stage 2: BC warm-up, then DAgger with a share ``dagger_ratio`` of student-driven envs."""
+
+    clips: tuple[str, ...] = param(("walk",), "clip names of the dataset spec")
+    experts: dict[str, str] = param(factory=dict, doc="clip -> expert checkpoint path")
+    num_envs: int = param(512, "parallel environments", ge=1)
+    horizon: int = param(32, "control steps per env per iteration", ge=1)
+    warmup_iterations: int = param(100, "pure BC iterations (all expert-driven)", ge=0)
+    max_iterations: int = param(1000, "stop after this many iterations", ge=1)
+    dagger_ratio: float = param(0.75, "share of student-driven envs after the warm-up", ge=0, le=1)
+    student_samples_actions: bool = param(True, "student-driven envs sample from its Gaussian")
+    dataset_size: int = param(1_000_000, "most recent labelled samples kept", ge=1)
+    epochs: int = param(2, "passes over a slice of the dataset per iteration", ge=1)
+    batch_size: int = param(4096, "samples per gradient step", ge=1)
+    updates_per_iteration: int = param(8, "gradient steps per iteration", ge=1)
+    lr: float = param(3e-4, "Adam learning rate", gt=0)
+    lr_final_frac: float = param(1.0, "linear decay to lr * this over the budget", gt=0, le=1)
+    max_grad_norm: float = param(1.0, "gradient-norm clip", gt=0)
+    eval_every: int = param(25, "iterations between evaluations", ge=1)
+    save_every: int = param(25, "iterations between checkpoints", ge=1)
+    max_minutes: float = param(0.0, "stop after this wall time (0: no limit)", ge=0)
+    seed: int = param(0, "seed of the weights, the actions and the environment's resets", ge=0)
+    threads: int = param(0, "torch threads (0: leave torch's default)", ge=0)
+    env: TrackingEnvConfig = param(factory=TrackingEnvConfig)
+    policy: PolicyConfig = param(factory=PolicyConfig)
+
+    def check(self) -> None:
+        _check_common(self)
+
+    def validate(self) -> None:
+        """What a distillation needs beyond valid fields: an expert for every clip."""
+        missing = [c for c in self.clips if c not in self.experts]
+        if missing:
+            raise UserError(f"no expert given for clip(s): {', '.join(missing)}")
+
+
+def _check_common(cfg) -> None:
+    if not cfg.clips:
+        raise UserError(f"{type(cfg).__name__}.clips: at least one clip is needed")
+    if cfg.env.seed != 0:  # one seed per run: the environment's is derived from it
+        raise UserError(
+            f"{type(cfg).__name__}.env.seed: a run's environment is seeded by its 'seed' "
+            f"field; set seed={cfg.env.seed} instead"
+        )
+
+
+def env_config_of(cfg: TrainConfig | DistillConfig, seed_offset: int = 0) -> TrackingEnvConfig:
+    """The environment a run trains in: its env section, seeded by the run's seed."""
+    return replace(cfg.env, seed=cfg.seed + seed_offset)
+
+
+# ---------------------------------------------------------------- presets
+
+# "cpu": the environment and network that learned fastest per wall-clock second on the 2-core
+# machine (residual actions, 512-256 MLPs); every stage and the baseline share them
+_CPU_ENV = TrackingEnvConfig(action_mode="residual", num_future=2)
+_CPU_POLICY = PolicyConfig(actor_hidden=(512, 256), critic_hidden=(512, 256), action_std=0.1)
+
+TRAIN_PRESETS: dict[str, TrainConfig] = {
+    # the paper's scale and the anchors' (PM2) hyperparameters
+    "paper": TrainConfig(
+        num_envs=4096,
+        max_iterations=5000,
+        env=TrackingEnvConfig(action_mode="absolute", num_future=2),
+        policy=PolicyConfig(actor_hidden=(1024, 512), critic_hidden=(1024, 512)),
+        ppo=PPOConfig(
+            horizon=32,
+            epochs=1,
+            minibatches=8,
+            actor_lr=2e-5,
+            critic_lr=1e-4,
+            max_grad_norm=50.0,
+            bounds_coef=10.0,
+        ),
+    ),
+    "cpu": TrainConfig(
+        num_envs=512,
+        max_iterations=100000,
+        max_samples=10_000_000,
+        max_minutes=60.0,
+        eval_every=20,
+        save_every=10,
+        stop_on_success=True,
+        env=_CPU_ENV,
+        policy=_CPU_POLICY,
+        ppo=PPOConfig(
+            horizon=16,
+            epochs=3,
+            minibatches=4,
+            actor_lr=1e-4,
+            critic_lr=3e-4,
+            max_grad_norm=1.0,
+            gamma=0.95,
+        ),
+    ),
+    # for tests
+    "tiny": TrainConfig(
+        num_envs=8,
+        max_iterations=2,
+        eval_every=1,
+        save_every=1,
+        env=TrackingEnvConfig(num_future=1),
+        policy=PolicyConfig(actor_hidden=(32,), critic_hidden=(32,)),
+        ppo=PPOConfig(horizon=4, epochs=1, minibatches=2),
+    ),
+}
+PRESETS = TRAIN_PRESETS
+
+DISTILL_PRESETS: dict[str, DistillConfig] = {
+    "cpu": DistillConfig(
+        num_envs=512,
+        horizon=16,
+        warmup_iterations=100,
+        max_iterations=1000,
+        eval_every=25,
+        env=_CPU_ENV,
+        policy=_CPU_POLICY,
+    ),
+    "paper": DistillConfig(
+        num_envs=4096,
+        horizon=32,
+        warmup_iterations=1000,
+        max_iterations=10000,
+        eval_every=100,
+        lr=2e-5,
+        env=TrackingEnvConfig(action_mode="absolute", num_future=2),
+    ),
+    "smoke": DistillConfig(
+        num_envs=8,
+        horizon=4,
+        warmup_iterations=1,
+        max_iterations=2,
+        eval_every=1,
+        save_every=1,
+        batch_size=32,
+        updates_per_iteration=1,
+        dataset_size=1024,
+        env=TrackingEnvConfig(num_future=1),
+        policy=PolicyConfig(actor_hidden=(32,), critic_hidden=(32,)),
+    ),
 }
 
 
-def _merge(obj, overrides: dict, where: str):
-    for key, value in overrides.items():
-        if is_dataclass(obj):
-            names = {f.name for f in fields(obj)}
-            if key not in names:
-                raise UserError(f"{where}: unknown config field '{key}' (known: {sorted(names)})")
-            cur = getattr(obj, key)
-            if is_dataclass(cur) and isinstance(value, dict):
-                _merge(cur, value, f"{where}.{key}")
-            elif isinstance(cur, dict) and isinstance(value, dict):
-                setattr(obj, key, {**cur, **value})
-            else:
-                if isinstance(cur, tuple) and isinstance(value, list | tuple):
-                    value = tuple(value)
-                setattr(obj, key, value)
-        else:
-            raise UserError(f"{where}: cannot set '{key}'")
-    return obj
-
-
-def parse_override(text: str) -> dict:
-    """'ppo.actor_lr=3e-4' -> {'ppo': {'actor_lr': 0.0003}}; values are Python literals."""
-    if "=" not in text:
-        raise UserError(f"--set expects key=value, got '{text}'")
-    key, raw = text.split("=", 1)
-    try:
-        value = ast.literal_eval(raw)
-    except (ValueError, SyntaxError):
-        value = raw  # a bare string
-    out: dict = {}
-    cur = out
-    parts = key.strip().split(".")
-    for p in parts[:-1]:
-        cur = cur.setdefault(p, {})
-    cur[parts[-1]] = value
-    return out
+def _preset(presets: dict, name: str, what: str):
+    if name not in presets:
+        raise UserError(f"unknown {what} preset '{name}' (choose from {', '.join(presets)})")
+    return presets[name]
 
 
 def make_config(preset: str = "cpu", overrides: list[str] | None = None, **fields_) -> TrainConfig:
-    if preset not in PRESETS:
-        raise UserError(f"unknown preset '{preset}' (choose from {', '.join(PRESETS)})")
-    cfg = _merge(TrainConfig(), PRESETS[preset], f"preset {preset}")
-    cfg = _merge(cfg, fields_, "config")
-    for text in overrides or []:
-        cfg = _merge(cfg, parse_override(text), f"--set {text}")
-    return cfg
+    """A preset with ``fields_`` (Python values, nested dicts merge) and then ``overrides``
+    (``FIELD=VALUE`` strings, as ``--set`` takes them) applied."""
+    cfg = merge(_preset(TRAIN_PRESETS, preset, "training"), fields_)
+    return apply_overrides(cfg, overrides)
+
+
+def make_distill_config(
+    preset: str = "cpu", overrides: list[str] | None = None, **fields_
+) -> DistillConfig:
+    cfg = merge(_preset(DISTILL_PRESETS, preset, "distillation"), fields_)
+    return apply_overrides(cfg, overrides)
 
 
 def config_to_dict(cfg) -> dict:
-    return asdict(cfg)
+    return to_dict(cfg)
 
 
 def config_from_dict(d: dict) -> TrainConfig:
-    return _merge(TrainConfig(), d, "checkpoint config")
+    """A TrainConfig from its ``to_dict`` form (also the partial form of older checkpoints,
+    whose ``env`` holds only the fields that differed from the defaults)."""
+    return from_dict(TrainConfig, d, "checkpoint config")
+
+
+def distill_config_from_dict(d: dict) -> DistillConfig:
+    return from_dict(DistillConfig, d, "distillation config")

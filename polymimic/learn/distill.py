@@ -10,20 +10,25 @@ trained on it by the negative log-likelihood of the expert action under its Gaus
 
 from __future__ import annotations
 
-import copy
 import json
 import math
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
 from tqdm import tqdm
 
 from polymimic import humanoid
+from polymimic.configs import apply_overrides
 from polymimic.errors import UserError
 from polymimic.learn import distributed
-from polymimic.learn.config import TrainConfig, _merge, config_to_dict, parse_override
+from polymimic.learn.config import (
+    DistillConfig,
+    TrainConfig,
+    config_from_dict,
+    config_to_dict,
+    distill_config_from_dict,
+)
 from polymimic.learn.train import (
     MetricsLog,
     _to_cpu,
@@ -36,7 +41,7 @@ from polymimic.learn.train import (
     restore_progress,
 )
 from polymimic.policy.checkpoint import load_checkpoint, save_checkpoint
-from polymimic.policy.networks import Actor, PolicyConfig, gaussian_log_prob
+from polymimic.policy.networks import Actor, gaussian_log_prob
 from polymimic.utils import atomic_write
 
 
@@ -63,8 +68,6 @@ class ExpertBank:
                 layout, first = data["obs_layout"], path
             elif data["obs_layout"] != layout:
                 raise UserError(f"experts have incompatible observation layouts: {first} vs {path}")
-            from polymimic.learn.config import config_from_dict
-
             cfg = config_from_dict(data["config"])
             actor = build_actor(cfg, int(layout["obs_dim"]), humanoid.NUM_DOF)
             actor.load_state_dict(data["actor"])
@@ -86,66 +89,6 @@ class ExpertBank:
                 m, s = expert.act(obs[rows])
                 mean[rows], std[rows] = m, s
         return mean, std
-
-
-@dataclass
-class DistillConfig:
-    clips: tuple[str, ...] = ("walk",)
-    experts: dict = field(default_factory=dict)  # clip -> checkpoint path
-    num_envs: int = 512
-    horizon: int = 32
-    warmup_iterations: int = 100  # pure BC (all expert-driven)
-    max_iterations: int = 1000
-    dagger_ratio: float = 0.75  # share of student-driven (relabelled) envs after the warm-up
-    student_samples_actions: bool = True  # student-driven envs sample from its Gaussian
-    dataset_size: int = 1_000_000  # most recent labelled samples kept (aggregation)
-    epochs: int = 2  # passes over a slice of the dataset per iteration
-    batch_size: int = 4096
-    updates_per_iteration: int = 8
-    lr: float = 3e-4
-    lr_final_frac: float = 1.0  # linear decay to lr * this by the end of the budget (1: constant)
-    max_grad_norm: float = 1.0
-    eval_every: int = 25
-    save_every: int = 25
-    max_minutes: float = 0.0
-    seed: int = 0
-    threads: int = 0  # torch threads (0: leave torch's default)
-    env: dict = field(default_factory=dict)
-    policy: PolicyConfig = field(default_factory=PolicyConfig)
-
-    def validate(self) -> None:
-        if not 0.0 <= self.dagger_ratio <= 1.0:
-            raise UserError(f"dagger_ratio must be in [0, 1], got {self.dagger_ratio}")
-        if not 0.0 < self.lr_final_frac <= 1.0:
-            raise UserError(f"lr_final_frac must be in (0, 1], got {self.lr_final_frac}")
-        missing = [c for c in self.clips if c not in self.experts]
-        if missing:
-            raise UserError(f"no expert given for clip(s): {', '.join(missing)}")
-
-
-def distill_config_from_dict(d: dict) -> DistillConfig:
-    d = dict(d)
-    d["clips"] = tuple(d.get("clips", ()))
-    return _merge(DistillConfig(), d, "distill config")
-
-
-DISTILL_PRESETS: dict[str, dict] = {
-    "cpu": {
-        "num_envs": 512, "horizon": 16, "warmup_iterations": 100, "max_iterations": 1000,
-        "eval_every": 25, "env": {"action_mode": "residual", "num_future": 2},
-        "policy": {"actor_hidden": (512, 256), "critic_hidden": (512, 256), "action_std": 0.1},
-    },
-    "paper": {
-        "num_envs": 4096, "horizon": 32, "warmup_iterations": 1000, "max_iterations": 10000,
-        "eval_every": 100, "lr": 2e-5, "env": {"action_mode": "absolute", "num_future": 2},
-    },
-    "smoke": {
-        "num_envs": 8, "horizon": 4, "warmup_iterations": 1, "max_iterations": 2,
-        "eval_every": 1, "save_every": 1, "batch_size": 32, "updates_per_iteration": 1,
-        "dataset_size": 1024, "env": {"num_future": 1},
-        "policy": {"actor_hidden": (32,), "critic_hidden": (32,)},
-    },
-}  # fmt: skip
 
 
 class DistillTrainer:
@@ -174,8 +117,7 @@ class DistillTrainer:
                 raise UserError(f"{last}: nothing to resume (no checkpoint in {self.run_dir})")
             state = load_checkpoint(last)
             cfg = distill_config_from_dict(json.loads(state["distill_config"]))
-            for text in overrides or []:  # e.g. a longer max_minutes
-                cfg = _merge(cfg, parse_override(text), f"--set {text}")
+            cfg = apply_overrides(cfg, overrides)  # e.g. a longer max_minutes
         elif last.exists():
             raise UserError(
                 f"{self.run_dir}: run folder has a checkpoint; use --resume or a new --run"
@@ -215,7 +157,7 @@ class DistillTrainer:
         if not self.main:
             return
         self.run_dir.mkdir(parents=True, exist_ok=True)
-        text = json.dumps(config_to_dict(cfg), indent=2, default=str)
+        text = json.dumps(config_to_dict(cfg), indent=2)
         atomic_write(self.run_dir / "config.json", lambda t: Path(t).write_text(text))
         self.metrics = MetricsLog(
             self.run_dir / "metrics.csv", self.iteration if state is not None else None
@@ -226,8 +168,8 @@ class DistillTrainer:
         return TrainConfig(
             clips=tuple(c.clips),
             num_envs=c.num_envs,
-            env=dict(c.env),
-            policy=copy.deepcopy(c.policy),
+            env=c.env,
+            policy=c.policy,
             seed=c.seed,
         )
 
@@ -319,7 +261,7 @@ class DistillTrainer:
         payload = {
             "kind": "student",
             "config": config_to_dict(self.train_cfg),
-            "distill_config": json.dumps(config_to_dict(self.cfg), default=str),
+            "distill_config": json.dumps(config_to_dict(self.cfg)),
             "clips": list(self.cfg.clips),
             "obs_layout": self.env.obs_layout,
             "sim": self.env.sim_info,

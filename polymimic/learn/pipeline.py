@@ -9,18 +9,18 @@ reports mean and standard deviation.
 
 from __future__ import annotations
 
-import copy
 import csv
 import json
 import statistics
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
+from polymimic.configs import Config, apply_overrides, from_dict, merge, param, to_dict
 from polymimic.dataset import PAPER_CLIPS
 from polymimic.errors import UserError
-from polymimic.learn.config import config_to_dict, make_config
-from polymimic.learn.distill import DISTILL_PRESETS, DistillConfig, DistillTrainer
+from polymimic.learn.config import DISTILL_PRESETS, TRAIN_PRESETS, DistillConfig, TrainConfig
+from polymimic.learn.distill import DistillTrainer
 from polymimic.learn.train import PPOTrainer
 from polymimic.utils import atomic_write
 
@@ -34,51 +34,65 @@ def variant_name(ratio: float) -> str:
 
 
 @dataclass
-class PipelinePreset:
-    clips: tuple[str, ...]
-    expert_preset: str
-    expert_overrides: list[str] = field(default_factory=list)
-    distill: dict = field(default_factory=dict)  # DistillConfig fields
-    ppo_preset: str = "cpu"
-    ppo_overrides: list[str] = field(default_factory=list)  # finetune and scratch
-    finetune_overrides: list[str] = field(default_factory=list)
-    scratch_overrides: list[str] = field(default_factory=list)
+class PipelinePreset(Config):
+    """The chain's trainings as config values; each job takes its clips and seed from here.
+
+    The fine-tunes and the baseline train in the students' environment with their network
+    (set in each preset), so that every row of Table 1 is the same policy class.
+    """
+
+    clips: tuple[str, ...] = param(PAPER_CLIPS, "the clips of Table 1")
+    expert: TrainConfig = param(factory=TrainConfig)
+    distill: DistillConfig = param(factory=DistillConfig)
+    finetune: TrainConfig = param(factory=TrainConfig)
+    scratch: TrainConfig = param(factory=TrainConfig)
+
+
+def _pipeline_preset(clips, expert, distill, ppo, finetune: dict, scratch: dict) -> PipelinePreset:
+    students = {"env": distill.env, "policy": distill.policy}
+    return PipelinePreset(
+        clips=clips,
+        expert=expert,
+        distill=distill,
+        finetune=merge(ppo, {**students, "freeze_actor_normalizer": True, **finetune}),
+        scratch=merge(ppo, {**students, **scratch}),
+    )
 
 
 PIPELINE_PRESETS: dict[str, PipelinePreset] = {
-    "smoke": PipelinePreset(
-        clips=("walk", "swing"),
-        expert_preset="tiny",
+    "smoke": _pipeline_preset(
+        ("walk", "swing"),
+        expert=TRAIN_PRESETS["tiny"],
         distill=DISTILL_PRESETS["smoke"],
-        ppo_preset="tiny",
+        ppo=TRAIN_PRESETS["tiny"],
+        finetune={},
+        scratch={},
     ),
-    "cpu": PipelinePreset(
-        clips=PAPER_CLIPS,
-        expert_preset="cpu",
+    "cpu": _pipeline_preset(
+        PAPER_CLIPS,
+        expert=TRAIN_PRESETS["cpu"],
         # budgets sized for two jobs side by side on a 2-core machine (--jobs 2): 18 min per
         # distillation and per fine-tune; the baseline gets about the env samples of the whole
         # chain it competes with (six experts 6.7 M + distillation ~2 M + fine-tune ~2 M)
-        distill={
-            **DISTILL_PRESETS["cpu"],
+        distill=merge(
+            DISTILL_PRESETS["cpu"],
+            {"max_minutes": 18.0, "warmup_iterations": 40, "lr_final_frac": 0.1},
+        ),
+        ppo=merge(TRAIN_PRESETS["cpu"], {"max_samples": 0, "stop_on_success": False}),
+        finetune={
             "max_minutes": 18.0,
-            "warmup_iterations": 40,
-            "lr_final_frac": 0.1,
+            # a fitted actor waits for a fitted critic, and takes the anchors' (PM2) small steps
+            "ppo": {"critic_warmup_iterations": 50, "actor_lr": 2e-5},
         },
-        ppo_preset="cpu",
-        ppo_overrides=["max_samples=0", "stop_on_success=False"],
-        finetune_overrides=[
-            "max_minutes=18.0",
-            "ppo.critic_warmup_iterations=50",  # a fitted actor waits for a fitted critic
-            "ppo.actor_lr=2e-5",  # the anchors' (PM2) actor lr: a fitted policy, small steps
-        ],
-        scratch_overrides=["max_minutes=0", "max_samples=11000000"],
+        scratch={"max_minutes": 0, "max_samples": 11_000_000},
     ),
-    "paper": PipelinePreset(
-        clips=PAPER_CLIPS,
-        expert_preset="paper",
+    "paper": _pipeline_preset(
+        PAPER_CLIPS,
+        expert=TRAIN_PRESETS["paper"],
         distill=DISTILL_PRESETS["paper"],
-        ppo_preset="paper",
-        finetune_overrides=["ppo.critic_warmup_iterations=20"],
+        ppo=TRAIN_PRESETS["paper"],
+        finetune={"ppo": {"critic_warmup_iterations": 20}},
+        scratch={},
     ),
 }
 
@@ -135,8 +149,9 @@ def _run_status(run: Path, cfg) -> str:
     """'new', 'partial' (resume from last.pt) or 'done' (summary.json); a run folder holding a
     different configuration is an error, not silently reused."""
     if (run / "config.json").is_file():
-        stored = json.loads((run / "config.json").read_text())
-        wanted = json.loads(json.dumps(config_to_dict(cfg), default=str))
+        # resolved through the config class, so an older partial config.json compares too
+        stored = to_dict(from_dict(type(cfg), json.loads((run / "config.json").read_text())))
+        wanted = to_dict(cfg)
         if _comparable(stored) != _comparable(wanted):
             raise UserError(
                 f"{run}: this run folder was made with a different configuration; "
@@ -164,8 +179,7 @@ class Job:
 def _apply_threads(job: Job, threads: int) -> None:
     if not threads:
         return
-    job.cfg.threads = threads
-    job.cfg.env = {**job.cfg.env, "sim": {**job.cfg.env.get("sim", {}), "nthread": threads}}
+    job.cfg = merge(job.cfg, {"threads": threads, "env": {"sim": {"nthread": threads}}})
 
 
 def run_job(job: Job, threads: int = 0, show_progress: bool = False) -> dict:
@@ -199,53 +213,31 @@ def plan_jobs(
     seeds: int,
 ) -> list[Job]:
     jobs: list[Job] = []
+    experts = {c: str(p) for c, p in expert_paths.items()}
     for seed in range(seeds):
         tag = f"seed{seed}"
-        student_policy = None
-        distill_jobs = []
-        for ratio in dagger_ratios:
-            dcfg = DistillConfig(
-                clips=tuple(pp.clips),
-                experts={c: str(p) for c, p in expert_paths.items()},
-                dagger_ratio=ratio,
-                seed=seed,
+        distill_jobs = [
+            Job(
+                f"distill_r{ratio:g} {tag}",
+                "distill",
+                merge(
+                    pp.distill,
+                    {"clips": pp.clips, "experts": experts, "dagger_ratio": ratio, "seed": seed},
+                ),
+                runs_dir / tag / f"distill_r{ratio:g}",
             )
-            for k, v in copy.deepcopy(pp.distill).items():
-                if k == "policy":
-                    for pk, pv in v.items():
-                        setattr(dcfg.policy, pk, pv)
-                else:
-                    setattr(dcfg, k, v)
-            student_policy = dcfg.policy
-            distill_jobs.append(
-                Job(
-                    f"distill_r{ratio:g} {tag}",
-                    "distill",
-                    dcfg,
-                    runs_dir / tag / f"distill_r{ratio:g}",
-                )
-            )
+            for ratio in dagger_ratios
+        ]
         # the scratch baseline first: it is the longest and depends on nothing
-        cfg = make_config(
-            pp.ppo_preset,
-            [*pp.ppo_overrides, *pp.scratch_overrides, f"seed={seed}"],
-            clips=tuple(pp.clips),
-        )
-        cfg.env = dict(pp.distill.get("env", cfg.env))
-        cfg.policy = copy.deepcopy(student_policy)  # the students' architecture
-        jobs.append(Job(f"scratch {tag}", "scratch", cfg, runs_dir / tag / "scratch"))
+        scratch = merge(pp.scratch, {"clips": pp.clips, "seed": seed})
+        jobs.append(Job(f"scratch {tag}", "scratch", scratch, runs_dir / tag / "scratch"))
         jobs += distill_jobs
         for ratio, dj in zip(dagger_ratios, distill_jobs, strict=True):
-            overrides = [*pp.ppo_overrides, *pp.finetune_overrides, f"seed={seed}"]
-            cfg = make_config(pp.ppo_preset, overrides, clips=tuple(pp.clips))
-            cfg.env = dict(pp.distill.get("env", cfg.env))
-            cfg.policy = copy.deepcopy(student_policy)
-            cfg.freeze_actor_normalizer = True  # the student was fitted to its statistics
             jobs.append(
                 Job(
                     f"finetune_r{ratio:g} {tag}",
                     "finetune",
-                    cfg,
+                    merge(pp.finetune, {"clips": pp.clips, "seed": seed}),
                     runs_dir / tag / f"finetune_r{ratio:g}",
                     init=dj.run / "checkpoints" / "best.pt",
                     after=dj.name,
@@ -307,9 +299,12 @@ def run_pipeline(
     show_progress: bool = True,
     jobs: int = 1,
     threads: int = 0,
+    overrides: list[str] | None = None,
 ) -> dict:
     """The whole chain. Runs that finished are reused and partial ones resumed, so an
-    interrupted pipeline continues where it stopped; ``jobs`` trains that many at once."""
+    interrupted pipeline continues where it stopped; ``jobs`` trains that many at once.
+    ``overrides``: ``FIELD=VALUE`` of the preset's :class:`PipelinePreset`, e.g.
+    ``distill.lr=1e-4`` or ``finetune.ppo.actor_lr=1e-5``."""
     from polymimic.eval.evaluate import evaluate_checkpoint
 
     if preset not in PIPELINE_PRESETS:
@@ -323,7 +318,7 @@ def run_pipeline(
         raise UserError(f"--seeds must be >= 1, got {seeds}")
     if jobs < 1:
         raise UserError(f"--jobs must be >= 1, got {jobs}")
-    pp = PIPELINE_PRESETS[preset]
+    pp = apply_overrides(PIPELINE_PRESETS[preset], overrides)
     out_dir, runs_dir, experts_dir = Path(out_dir), Path(runs_dir), Path(experts_dir)
     t_start = time.perf_counter()
     rows: dict[str, list[dict]] = {}
@@ -334,7 +329,7 @@ def run_pipeline(
     for clip in pp.clips:
         path = _expert_path(experts_dir, clip) or _expert_path(runs_dir / "experts", clip)
         if path is None:
-            cfg = make_config(pp.expert_preset, pp.expert_overrides, clips=(clip,))
+            cfg = merge(pp.expert, {"clips": (clip,)})
             run = runs_dir / "experts" / clip
             PPOTrainer(cfg, run, kind="expert", show_progress=show_progress).train()
             path = run / "checkpoints" / "best.pt"

@@ -12,29 +12,30 @@ from dataclasses import dataclass
 
 import torch
 
+from polymimic.configs import Config, param
 from polymimic.learn import distributed
 from polymimic.policy.networks import Actor, Critic, ObsNormalizer
 
 
 @dataclass
-class PPOConfig:
-    horizon: int = 32  # control steps per env per iteration
-    gamma: float = 0.99
-    lam: float = 0.95
-    clip: float = 0.2
-    epochs: int = 5
-    minibatches: int = 4
-    actor_lr: float = 2e-5
-    critic_lr: float = 1e-4
-    max_grad_norm: float = 50.0
-    value_coef: float = 1.0
-    bounds_coef: float = 0.0  # quadratic penalty on |mean| > 1 (absolute action mode)
-    desired_kl: float | None = None  # adaptive actor lr (rsl-rl style) when set
-    normalize_values: bool = True
-    bf16: bool = False  # bf16 autocast for the update (AMX on recent x86 CPUs)
-    # updates in which only the critic learns (the actor is held): a fine-tune from a distilled
-    # student starts with a random critic whose advantages would otherwise undo the student
-    critic_warmup_iterations: int = 0
+class PPOConfig(Config):
+    horizon: int = param(32, "control steps per env per iteration", ge=1)
+    gamma: float = param(0.99, "discount", gt=0, le=1)
+    lam: float = param(0.95, "GAE lambda", ge=0, le=1)
+    clip: float = param(0.2, "ratio clip", gt=0)
+    epochs: int = param(5, "passes over the rollout per iteration", ge=1)
+    minibatches: int = param(4, "minibatches per epoch", ge=1)
+    actor_lr: float = param(2e-5, "actor learning rate", gt=0)
+    critic_lr: float = param(1e-4, "critic learning rate", gt=0)
+    max_grad_norm: float = param(50.0, "gradient-norm clip", gt=0)
+    value_coef: float = param(1.0, "value-loss weight", ge=0)
+    bounds_coef: float = param(0.0, "quadratic penalty on |mean| > 1 (absolute mode)", ge=0)
+    desired_kl: float | None = param(None, "adaptive actor lr (rsl-rl style) when set", gt=0)
+    normalize_values: bool = param(True, "value targets normalised by running statistics")
+    bf16: bool = param(False, "bf16 autocast for the update (AMX on recent x86 CPUs)")
+    # a fine-tune from a distilled student starts with a random critic whose advantages would
+    # otherwise undo the student
+    critic_warmup_iterations: int = param(0, "updates in which only the critic learns", ge=0)
 
 
 def compute_gae(

@@ -11,20 +11,16 @@ import csv
 import json
 import math
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import torch
 from tqdm import tqdm
 
+from polymimic.configs import apply_overrides
 from polymimic.errors import UserError
 from polymimic.learn import distributed
-from polymimic.learn.config import (
-    TrainConfig,
-    _merge,
-    config_from_dict,
-    config_to_dict,
-    parse_override,
-)
+from polymimic.learn.config import TrainConfig, config_from_dict, config_to_dict, env_config_of
 from polymimic.learn.ppo import PPO, RolloutBuffer
 from polymimic.policy.checkpoint import load_checkpoint, save_checkpoint
 from polymimic.policy.networks import Actor, Critic, gaussian_log_prob
@@ -34,9 +30,7 @@ from polymimic.utils import atomic_write
 def env_device(cfg: TrainConfig) -> torch.device:
     """The device the environment (and so the learner) of cfg runs on: cpu for the cpu backend,
     the resolved warp device (``cuda:<LOCAL_RANK>`` by default) for the warp backend."""
-    from polymimic.env.tracking import TrackingEnvConfig
-
-    env_cfg = TrackingEnvConfig.from_dict({"seed": cfg.seed, **cfg.env})
+    env_cfg = env_config_of(cfg)
     if env_cfg.backend != "warp":
         return torch.device("cpu")
     from polymimic.sim.warp import resolve_device
@@ -45,13 +39,12 @@ def env_device(cfg: TrainConfig) -> torch.device:
 
 
 def make_env(cfg: TrainConfig, num_envs: int, eval_mode: bool = False, seed_offset: int = 0):
-    from polymimic.env.tracking import TrackingEnv, TrackingEnvConfig
+    from polymimic.env.tracking import TrackingEnv
     from polymimic.motion.library import MotionLibrary
 
-    env_cfg = TrackingEnvConfig.from_dict({"seed": cfg.seed, **cfg.env})
-    env_cfg.seed += seed_offset
+    env_cfg = env_config_of(cfg, seed_offset)
     if env_cfg.backend == "warp":  # the library's tensors on the simulator's device
-        env_cfg.device = str(env_device(cfg))
+        env_cfg = replace(env_cfg, device=str(env_device(cfg)))
         library = MotionLibrary.from_names(list(cfg.clips), device=env_cfg.device)
     else:
         library = MotionLibrary.from_names(list(cfg.clips))
@@ -123,8 +116,7 @@ class PPOTrainer:
             state = load_checkpoint(last)
             cfg = config_from_dict(state["config"])
             kind = state.get("kind", kind)
-            for text in overrides or []:  # e.g. a longer max_iterations
-                cfg = _merge(cfg, parse_override(text), f"--set {text}")
+            cfg = apply_overrides(cfg, overrides)  # e.g. a longer max_iterations
         elif last.exists():
             raise UserError(
                 f"{self.run_dir}: run folder has a checkpoint; use --resume or a new --run"

@@ -13,16 +13,18 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
+from polymimic.configs import Config, param
+
 ACTIVATIONS = {"relu": nn.ReLU, "elu": nn.ELU, "tanh": nn.Tanh, "silu": nn.SiLU}
 
 
 @dataclass
-class PolicyConfig:
-    actor_hidden: tuple[int, ...] = (1024, 512)
-    critic_hidden: tuple[int, ...] = (1024, 512)
-    activation: str = "relu"
-    action_std: float = 0.055  # fixed; PM2 logstd -2.9
-    init_output_scale: float = 0.01
+class PolicyConfig(Config):
+    actor_hidden: tuple[int, ...] = param((1024, 512), "actor MLP hidden sizes", ge=1)
+    critic_hidden: tuple[int, ...] = param((1024, 512), "critic MLP hidden sizes", ge=1)
+    activation: str = param("relu", "hidden activation", choices=tuple(ACTIVATIONS))
+    action_std: float = param(0.055, "fixed Gaussian std of the actions (PM2 logstd -2.9)", gt=0)
+    init_output_scale: float = param(0.01, "scale of the output layer's initial weights", gt=0)
 
 
 def mlp(in_dim: int, hidden: tuple[int, ...], out_dim: int, activation: str = "relu") -> nn.Module:

@@ -13,19 +13,20 @@ into a valid state (the env resets them to their reference).
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 from typing import Protocol, runtime_checkable
 
 import torch
 
 from polymimic import humanoid
+from polymimic.configs import Config, from_dict, param
 from polymimic.errors import UserError
 
 Tensor = torch.Tensor
 
 
 @dataclass(frozen=True)
-class SimConfig:
+class SimConfig(Config):
     """Physics rate and actuation; stored with every checkpoint (``to_dict``).
 
     Defaults were chosen by measured stability (see the notes in ``polymimic/sim/cpu.py``):
@@ -36,22 +37,12 @@ class SimConfig:
     stable. Set ``torque_limit=humanoid.TORQUE_LIMIT`` (500 N m) to restore the clamp.
     """
 
-    timestep: float = humanoid.DEFAULT_TIMESTEP  # s per physics step
-    substeps: int = 4  # physics steps per control step
-    torque_limit: float | None = None  # N m per hinge; None: unclamped PD
-    nthread: int = 0  # simulation threads (0: all CPUs)
-    max_abs_qvel: float = 1.0e3  # |qvel| above this (rad/s or m/s) counts as divergence
-    max_abs_qpos: float = 1.0e4  # |qpos| above this (m or rad) counts as divergence
-
-    def __post_init__(self):
-        if not (0.0 < self.timestep <= 0.05):
-            raise UserError(f"sim timestep must be in (0, 0.05] s, got {self.timestep}")
-        if int(self.substeps) != self.substeps or self.substeps < 1:
-            raise UserError(f"sim substeps must be an integer >= 1, got {self.substeps}")
-        if self.torque_limit is not None and not self.torque_limit > 0:
-            raise UserError(f"torque_limit must be > 0 or None, got {self.torque_limit}")
-        if self.nthread < 0:
-            raise UserError(f"nthread must be >= 0, got {self.nthread}")
+    timestep: float = param(humanoid.DEFAULT_TIMESTEP, "s per physics step", gt=0, le=0.05)
+    substeps: int = param(4, "physics steps per control step", ge=1)
+    torque_limit: float | None = param(None, "N m per hinge; None: unclamped PD", gt=0)
+    nthread: int = param(0, "simulation threads (0: all CPUs)", ge=0)
+    max_abs_qvel: float = param(1.0e3, "|qvel| above this (rad/s, m/s) is divergence", gt=0)
+    max_abs_qpos: float = param(1.0e4, "|qpos| above this (m, rad) is divergence", gt=0)
 
     @property
     def control_dt(self) -> float:
@@ -66,11 +57,7 @@ class SimConfig:
     @classmethod
     def from_dict(cls, d: dict) -> SimConfig:
         """Inverse of ``to_dict`` (its derived keys are ignored); unknown keys are an error."""
-        names = {f.name for f in fields(cls)}
-        unknown = set(d) - names - {"control_dt", "control_hz"}
-        if unknown:
-            raise UserError(f"unknown sim config field(s) {sorted(unknown)}")
-        return cls(**{k: v for k, v in d.items() if k in names})
+        return from_dict(cls, {k: v for k, v in d.items() if k not in ("control_dt", "control_hz")})
 
 
 class ConfigRates:

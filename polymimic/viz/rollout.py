@@ -12,6 +12,7 @@ translucent green ghost, a camera following the pelvis, the clip name and the li
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -41,17 +42,10 @@ class Policy:
         return str(self.data.get("kind", ""))
 
     def env_config(self):
-        """The TrackingEnvConfig the policy was trained with (its ``cfg.env`` overrides), on the
-        mujoco CPU backend whatever it trained on: one environment gains nothing from a GPU, and
-        a policy trained on warp/CUDA then renders and plays on any laptop."""
-        from polymimic.env.tracking import TrackingEnvConfig
-
-        env = {k: v for k, v in dict(self.cfg.env).items() if k != "device"}
-        env["backend"] = "cpu"
-        try:
-            return TrackingEnvConfig.from_dict(env)
-        except TypeError as e:
-            raise UserError(f"{self.path}: bad env config {self.cfg.env}: {e}") from None
+        """The TrackingEnvConfig the policy was trained with, on the mujoco CPU backend
+        whatever it trained on: one environment gains nothing from a GPU, and a policy trained
+        on warp/CUDA then renders and plays on any laptop."""
+        return dataclasses.replace(self.cfg.env, backend="cpu", device=None)
 
 
 def load_policy(checkpoint) -> Policy:

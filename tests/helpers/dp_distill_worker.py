@@ -6,14 +6,13 @@ from pathlib import Path
 import torch
 
 from polymimic.learn import distributed
-from polymimic.learn.config import _merge
-from polymimic.learn.distill import DISTILL_PRESETS, DistillConfig, DistillTrainer
+from polymimic.learn.config import make_distill_config
+from polymimic.learn.distill import DistillTrainer
 
 out = Path(sys.argv[1])
-cfg = _merge(DistillConfig(), DISTILL_PRESETS["smoke"], "smoke")
-cfg.clips = ("walk", "swing")
-cfg.experts = {c: str(out / "experts" / f"{c}.pt") for c in cfg.clips}
-cfg.dagger_ratio = 0.5
+clips = ("walk", "swing")
+experts = {c: str(out / "experts" / f"{c}.pt") for c in clips}
+cfg = make_distill_config("smoke", clips=clips, experts=experts, dagger_ratio=0.5)
 trainer = DistillTrainer(cfg, out / "run", show_progress=False)
 before = {k: v.clone() for k, v in trainer.student.state_dict().items()}
 summary = trainer.train()
