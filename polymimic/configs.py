@@ -96,7 +96,8 @@ def merge(cfg, overrides: dict, where: str = ""):
     if not isinstance(overrides, dict):
         raise UserError(f"{where}: expected a mapping of fields, got {type(overrides).__name__}")
     hints = _hints(type(cfg))
-    names = {f.name for f in fields(cfg)}
+    by_name = {f.name: f for f in fields(cfg)}
+    names = set(by_name)
     changes = {}
     for key, value in overrides.items():
         if key not in names:
@@ -107,8 +108,9 @@ def merge(cfg, overrides: dict, where: str = ""):
         current = getattr(cfg, key)
         if is_dataclass(current) and isinstance(value, dict):
             changes[key] = merge(current, value, f"{where}.{key}")
-        else:
+        else:  # checked here too, so that a refusal names the field's whole path
             changes[key] = _coerce(value, hints[key], f"{where}.{key}")
+            _check_range(changes[key], by_name[key], hints[key], f"{where}.{key}")
     return dataclasses.replace(cfg, **changes)
 
 
@@ -117,7 +119,7 @@ def parse_override(text: str) -> tuple[list[str], str]:
     key, sep, raw = text.partition("=")
     path = [p.strip() for p in key.strip().split(".")]
     if not sep or not all(path):
-        raise UserError(f"--set expects FIELD=VALUE (e.g. ppo.actor_lr=3e-4), got '{text}'")
+        raise UserError(f"--set {text}: expected FIELD=VALUE, e.g. ppo.actor_lr=3e-4")
     return path, raw.strip()
 
 
@@ -238,10 +240,10 @@ def _coerce_tuple(value, args, where: str) -> tuple:
     item = args[0] if args else str
     if isinstance(value, _Raw):
         text = value.strip()
-        if text[:1] in "([":
-            value = _literal(text, where, "a list like 512,256")
-        elif text == "":
+        if text == "":
             value = ()
+        elif text[0] in "([":
+            value = _literal(text, where, "a list like 512,256")
         else:
             value = [_Raw(x.strip()) for x in text.split(",")]
     if isinstance(value, str) or not isinstance(value, list | tuple):
