@@ -19,41 +19,53 @@ from polymimic.policy.networks import PolicyConfig
 
 
 @dataclass
-class TrainConfig(Config):
-    """A PPO run: a stage-1 expert, a stage-3 fine-tune or the from-scratch baseline."""
+class RunConfig(Config):
+    """What every training run has: its clips, environment, network, budgets and cadence."""
 
     clips: tuple[str, ...] = param(("walk",), "clip names of the dataset spec")
-    num_envs: int = param(4096, "parallel environments", ge=1)
-    max_iterations: int = param(5000, "stop after this many iterations", ge=1)
-    max_samples: int = param(0, "stop after this many env samples (0: no limit)", ge=0)
+    num_envs: int = param(512, "parallel environments", ge=1)
+    max_iterations: int = param(1000, "stop after this many iterations", ge=1)
     max_minutes: float = param(0.0, "stop after this wall time (0: no limit)", ge=0)
-    eval_every: int = param(50, "iterations between evaluations", ge=1)
+    eval_every: int = param(25, "iterations between evaluations", ge=1)
     save_every: int = param(25, "iterations between checkpoints", ge=1)
-    stop_on_success: bool = param(False, "stop once success == 1 and gt_err <= target_gt_err")
-    target_gt_err: float = param(0.06, "m, the gt_err that stop_on_success asks for", gt=0)
     seed: int = param(0, "seed of the weights, the actions and the environment's resets", ge=0)
     threads: int = param(0, "torch threads (0: leave torch's default)", ge=0)
-    # a fine-tuned (distilled) network was fitted to its observation statistics; re-estimating
-    # them on its own rollouts shifts every input it sees
-    freeze_actor_normalizer: bool = param(False, "keep the actor's observation statistics")
     env: TrackingEnvConfig = param(factory=TrackingEnvConfig)
     policy: PolicyConfig = param(factory=PolicyConfig)
-    ppo: PPOConfig = param(factory=PPOConfig)
 
     def check(self) -> None:
-        _check_common(self)
+        if not self.clips:
+            raise UserError(f"{type(self).__name__}.clips: at least one clip is needed")
+        if self.env.seed != 0:  # one seed per run: the environment's is derived from it
+            raise UserError(
+                f"{type(self).__name__}.env.seed: a run's environment is seeded by its 'seed' "
+                f"field; set seed={self.env.seed} instead"
+            )
 
 
 @dataclass
-class DistillConfig(Config):
+class TrainConfig(RunConfig):
+    """A PPO run: a stage-1 expert, a stage-3 fine-tune or the from-scratch baseline."""
+
+    num_envs: int = param(4096, "parallel environments", ge=1)
+    max_iterations: int = param(5000, "stop after this many iterations", ge=1)
+    eval_every: int = param(50, "iterations between evaluations", ge=1)
+    max_samples: int = param(0, "stop after this many env samples (0: no limit)", ge=0)
+    stop_on_success: bool = param(False, "stop once success == 1 and gt_err <= target_gt_err")
+    target_gt_err: float = param(0.06, "m, the gt_err that stop_on_success asks for", gt=0)
+    # a fine-tuned (distilled) network was fitted to its observation statistics; re-estimating
+    # them on its own rollouts shifts every input it sees
+    freeze_actor_normalizer: bool = param(False, "keep the actor's observation statistics")
+    ppo: PPOConfig = param(factory=PPOConfig)
+
+
+@dataclass
+class DistillConfig(RunConfig):
     """Stage 2: BC warm-up, then DAgger with a share ``dagger_ratio`` of student-driven envs."""
 
-    clips: tuple[str, ...] = param(("walk",), "clip names of the dataset spec")
     experts: dict[str, str] = param(factory=dict, doc="clip -> expert checkpoint path")
-    num_envs: int = param(512, "parallel environments", ge=1)
     horizon: int = param(32, "control steps per env per iteration", ge=1)
     warmup_iterations: int = param(100, "pure BC iterations (all expert-driven)", ge=0)
-    max_iterations: int = param(1000, "stop after this many iterations", ge=1)
     dagger_ratio: float = param(0.75, "share of student-driven envs after the warm-up", ge=0, le=1)
     student_samples_actions: bool = param(True, "student-driven envs sample from its Gaussian")
     dataset_size: int = param(1_000_000, "most recent labelled samples kept", ge=1)
@@ -63,32 +75,12 @@ class DistillConfig(Config):
     lr: float = param(3e-4, "Adam learning rate", gt=0)
     lr_final_frac: float = param(1.0, "linear decay to lr * this over the budget", gt=0, le=1)
     max_grad_norm: float = param(1.0, "gradient-norm clip", gt=0)
-    eval_every: int = param(25, "iterations between evaluations", ge=1)
-    save_every: int = param(25, "iterations between checkpoints", ge=1)
-    max_minutes: float = param(0.0, "stop after this wall time (0: no limit)", ge=0)
-    seed: int = param(0, "seed of the weights, the actions and the environment's resets", ge=0)
-    threads: int = param(0, "torch threads (0: leave torch's default)", ge=0)
-    env: TrackingEnvConfig = param(factory=TrackingEnvConfig)
-    policy: PolicyConfig = param(factory=PolicyConfig)
-
-    def check(self) -> None:
-        _check_common(self)
 
     def validate(self) -> None:
         """What a distillation needs beyond valid fields: an expert for every clip."""
         missing = [c for c in self.clips if c not in self.experts]
         if missing:
             raise UserError(f"no expert given for clip(s): {', '.join(missing)}")
-
-
-def _check_common(cfg) -> None:
-    if not cfg.clips:
-        raise UserError(f"{type(cfg).__name__}.clips: at least one clip is needed")
-    if cfg.env.seed != 0:  # one seed per run: the environment's is derived from it
-        raise UserError(
-            f"{type(cfg).__name__}.env.seed: a run's environment is seeded by its 'seed' "
-            f"field; set seed={cfg.env.seed} instead"
-        )
 
 
 def env_config_of(cfg: TrainConfig | DistillConfig, seed_offset: int = 0) -> TrackingEnvConfig:
@@ -104,88 +96,36 @@ _CPU_ENV = TrackingEnvConfig(action_mode="residual", num_future=2)
 _CPU_POLICY = PolicyConfig(actor_hidden=(512, 256), critic_hidden=(512, 256), action_std=0.1)
 
 TRAIN_PRESETS: dict[str, TrainConfig] = {
-    # the paper's scale and the anchors' (PM2) hyperparameters
-    "paper": TrainConfig(
-        num_envs=4096,
-        max_iterations=5000,
-        env=TrackingEnvConfig(action_mode="absolute", num_future=2),
-        policy=PolicyConfig(actor_hidden=(1024, 512), critic_hidden=(1024, 512)),
-        ppo=PPOConfig(
-            horizon=32,
-            epochs=1,
-            minibatches=8,
-            actor_lr=2e-5,
-            critic_lr=1e-4,
-            max_grad_norm=50.0,
-            bounds_coef=10.0,
-        ),
-    ),
+    # the paper's scale and the anchors' (ProtoMotions 2) hyperparameters: the defaults
+    "paper": TrainConfig(),
     "cpu": TrainConfig(
-        num_envs=512,
-        max_iterations=100000,
-        max_samples=10_000_000,
-        max_minutes=60.0,
-        eval_every=20,
-        save_every=10,
-        stop_on_success=True,
-        env=_CPU_ENV,
-        policy=_CPU_POLICY,
-        ppo=PPOConfig(
-            horizon=16,
-            epochs=3,
-            minibatches=4,
-            actor_lr=1e-4,
-            critic_lr=3e-4,
-            max_grad_norm=1.0,
-            gamma=0.95,
-        ),
+        num_envs=512, max_iterations=100000, max_samples=10_000_000, max_minutes=60.0,
+        eval_every=20, save_every=10, stop_on_success=True, env=_CPU_ENV, policy=_CPU_POLICY,
+        ppo=PPOConfig(horizon=16, epochs=3, minibatches=4, actor_lr=1e-4, critic_lr=3e-4,
+                      max_grad_norm=1.0, gamma=0.95, bounds_coef=0.0),
     ),
     # for tests
     "tiny": TrainConfig(
-        num_envs=8,
-        max_iterations=2,
-        eval_every=1,
-        save_every=1,
+        num_envs=8, max_iterations=2, eval_every=1, save_every=1,
         env=TrackingEnvConfig(num_future=1),
         policy=PolicyConfig(actor_hidden=(32,), critic_hidden=(32,)),
-        ppo=PPOConfig(horizon=4, epochs=1, minibatches=2),
+        ppo=PPOConfig(horizon=4, epochs=1, minibatches=2, bounds_coef=0.0),
     ),
-}
-PRESETS = TRAIN_PRESETS
+}  # fmt: skip
 
 DISTILL_PRESETS: dict[str, DistillConfig] = {
-    "cpu": DistillConfig(
-        num_envs=512,
-        horizon=16,
-        warmup_iterations=100,
-        max_iterations=1000,
-        eval_every=25,
-        env=_CPU_ENV,
-        policy=_CPU_POLICY,
-    ),
+    "cpu": DistillConfig(horizon=16, env=_CPU_ENV, policy=_CPU_POLICY),
     "paper": DistillConfig(
-        num_envs=4096,
-        horizon=32,
-        warmup_iterations=1000,
-        max_iterations=10000,
-        eval_every=100,
-        lr=2e-5,
-        env=TrackingEnvConfig(action_mode="absolute", num_future=2),
+        num_envs=4096, horizon=32, warmup_iterations=1000, max_iterations=10000,
+        eval_every=100, lr=2e-5,
     ),
     "smoke": DistillConfig(
-        num_envs=8,
-        horizon=4,
-        warmup_iterations=1,
-        max_iterations=2,
-        eval_every=1,
-        save_every=1,
-        batch_size=32,
-        updates_per_iteration=1,
-        dataset_size=1024,
+        num_envs=8, horizon=4, warmup_iterations=1, max_iterations=2, eval_every=1,
+        save_every=1, batch_size=32, updates_per_iteration=1, dataset_size=1024,
         env=TrackingEnvConfig(num_future=1),
         policy=PolicyConfig(actor_hidden=(32,), critic_hidden=(32,)),
     ),
-}
+}  # fmt: skip
 
 
 def _preset(presets: dict, name: str, what: str):
