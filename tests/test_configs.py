@@ -55,7 +55,7 @@ def test_values_are_read_as_their_fields_type():
         ("ppo=3", r"ppo is a section \(PPOConfig\)"),
         ("ppo.actor_lr=fast", r"TrainConfig.ppo.actor_lr: expected float, got 'fast'"),
         ("ppo.actor_lr=-1", r"TrainConfig.ppo.actor_lr: -1.0 is out of range \(float > 0\)"),
-        ("ppo.gamma=2", r"out of range \(float in \(0, 1\]\)"),
+        ("ppo.gamma=2", r"out of range \(float in \[0, 1\]\)"),
         ("ppo.actor_rl=1e-4", r"unknown field 'actor_rl' of PPOConfig"),
         ("env.action_mode=torque", r"not allowed \(str, one of 'absolute', 'residual'\)"),
         ("num_envs=1.5", r"num_envs: expected int, got 1.5"),

@@ -22,7 +22,7 @@ class PPOConfig(Config):
     """The defaults are the anchors' (ProtoMotions 2) values, the paper's setting."""
 
     horizon: int = param(32, "control steps per env per iteration", ge=1)
-    gamma: float = param(0.99, "discount", gt=0, le=1)
+    gamma: float = param(0.99, "discount", ge=0, le=1)
     lam: float = param(0.95, "GAE lambda", ge=0, le=1)
     clip: float = param(0.2, "ratio clip", gt=0)
     epochs: int = param(1, "passes over the rollout per iteration", ge=1)
