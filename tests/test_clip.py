@@ -25,26 +25,8 @@ from polymimic.motion.clip import (
 DATA_CLIPS = sorted(clips_dir().glob("*.npz")) if clips_dir().is_dir() else []
 
 
-def synthetic_qpos(T: int = 40, fps: float = 30.0, seed: int = 0) -> np.ndarray:
-    rng = np.random.default_rng(seed)
-    t = np.arange(T)[:, None] / fps
-    qpos = np.zeros((T, humanoid.NQ))
-    qpos[:, 0] = 1.1 * t[:, 0]
-    qpos[:, 1] = 0.2 * np.sin(2 * t[:, 0])
-    qpos[:, 2] = 1.0 + 0.05 * np.sin(5 * t[:, 0])
-    eul = np.c_[1.2 * t, 0.15 * np.sin(3 * t), 0.1 * np.cos(2 * t)]
-    qpos[:, 3:7] = Rotation.from_euler("zyx", eul).as_quat(scalar_first=True)
-    qpos[:, 7:] = 0.5 * np.sin(2 * np.pi * rng.uniform(0.3, 1.2, 69) * t + rng.uniform(0, 6, 69))
-    return qpos
-
-
 @pytest.fixture(scope="module")
-def model():
-    return humanoid.load_model()
-
-
-@pytest.fixture(scope="module")
-def clip(model):
+def clip(model, synthetic_qpos):
     return clip_from_qpos("synthetic", synthetic_qpos(), 30.0, source="test", model=model)
 
 
@@ -125,7 +107,7 @@ def test_bad_clip_files(clip, tmp_path, make, words):
     assert isinstance(e.value, UserError)
 
 
-def test_clip_from_qpos_rejects_bad_input(model):
+def test_clip_from_qpos_rejects_bad_input(model, synthetic_qpos):
     qpos = synthetic_qpos(5)
     with pytest.raises(ClipError, match="qpos must be"):
         clip_from_qpos("x", qpos[:, :70], 30.0, model=model)
@@ -172,7 +154,7 @@ def test_stored_velocities_match_finite_differences(any_clip):
     assert np.all(err <= 0.1 + 0.05 * ang_speed), float(err.max())
 
 
-def test_synthetic_velocities_converge(model, clip):
+def test_synthetic_velocities_converge(model, clip, synthetic_qpos):
     """For a smooth motion the two velocity rules differ only at second order in dt."""
 
     def worst(c):
@@ -214,7 +196,7 @@ def test_floor_placement_puts_lowest_point_at_zero(model, any_clip):
     assert lows.min() == pytest.approx(0.0, abs=1e-6)
 
 
-def test_place_on_floor_moves_only_height(model):
+def test_place_on_floor_moves_only_height(model, synthetic_qpos):
     qpos = synthetic_qpos(10)
     placed = clip_from_qpos("p", qpos, 30.0, model=model)
     raw = clip_from_qpos("r", qpos, 30.0, model=model, place_on_floor=False)

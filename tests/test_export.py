@@ -12,11 +12,9 @@ from polymimic.errors import UserError
 onnxruntime = pytest.importorskip("onnxruntime", reason="pip install onnxruntime")
 pytest.importorskip("onnxscript", reason="torch's ONNX exporter needs onnxscript")
 
-from test_rollout_render import cli, make_checkpoint, make_data_dir  # noqa: E402
-
 
 @pytest.fixture(scope="module")
-def checkpoint(tmp_path_factory):
+def checkpoint(make_data_dir, make_checkpoint, tmp_path_factory):
     """A tiny checkpoint whose actor gives large, varied actions (a stricter comparison)."""
     root = make_data_dir(tmp_path_factory.mktemp("data"))
     with pytest.MonkeyPatch.context() as mp:
@@ -90,7 +88,7 @@ def test_check_onnx_drives_the_humanoid_within_1e5(checkpoint, tmp_path):
     assert not bad["passed"] and bad["max_abs_diff"] > 1e-3
 
 
-def test_export_command_and_errors(checkpoint, tmp_path, capsys):
+def test_export_command_and_errors(checkpoint, cli, tmp_path, capsys):
     out = tmp_path / "cli"
     argv = ["export", "onnx", "--checkpoint", str(checkpoint), "--out", str(out)]
     assert cli([*argv, "--check", "--steps", "5"]) == 0

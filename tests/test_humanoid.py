@@ -5,11 +5,6 @@ import pytest
 from polymimic import humanoid
 
 
-@pytest.fixture(scope="module")
-def model():
-    return humanoid.load_model()
-
-
 def test_counts(model):
     assert model.nbody == 25  # world + 24
     assert model.njnt == 1 + 69

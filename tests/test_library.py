@@ -7,31 +7,13 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
-from polymimic import humanoid
 from polymimic.errors import UserError
 from polymimic.motion.clip import clip_from_qpos, save_clip
 from polymimic.motion.library import MotionLibrary, MotionState
 
 
-def synthetic_qpos(T: int, fps: float, seed: int) -> np.ndarray:
-    rng = np.random.default_rng(seed)
-    t = np.arange(T)[:, None] / fps
-    qpos = np.zeros((T, humanoid.NQ))
-    qpos[:, 0] = 0.7 * t[:, 0]
-    qpos[:, 1] = 0.1 * np.sin(2 * t[:, 0])
-    eul = np.c_[1.5 * t, 0.1 * np.sin(3 * t), 0.05 + 0 * t]
-    qpos[:, 3:7] = Rotation.from_euler("zyx", eul).as_quat(scalar_first=True)
-    qpos[:, 7:] = 0.4 * np.sin(2 * np.pi * rng.uniform(0.3, 1.2, 69) * t + rng.uniform(0, 6, 69))
-    return qpos
-
-
 @pytest.fixture(scope="module")
-def model():
-    return humanoid.load_model()
-
-
-@pytest.fixture(scope="module")
-def clips(model):
+def clips(model, synthetic_qpos):
     return [
         clip_from_qpos("a", synthetic_qpos(12, 30.0, 0), 30.0, model=model),
         clip_from_qpos("b", synthetic_qpos(9, 20.0, 1), 20.0, model=model),

@@ -8,6 +8,7 @@ import pytest
 
 from polymimic.cli import main
 from polymimic.errors import UserError
+from polymimic.eval import plots
 from polymimic.eval.plots import plot_runs, plot_success, read_metrics
 
 
@@ -51,17 +52,49 @@ def assert_non_blank(img):
     assert float(rgb.min()) < 0.5  # some dark pixels (axes, text)
 
 
-def test_plot_command_writes_a_non_blank_png(tmp_path, capsys):
+# y of write_metrics's columns at iteration `it` of `n` (reward has noise: its x only)
+CURVES = {
+    "eval_success": lambda it, n: np.minimum(1.0, it / n),
+    "eval_gt_err": lambda it, n: 0.3 * np.exp(-it / 5),
+    "r_gp": lambda it, n: 0.3 + 0.04 * it,
+    "r_gr": lambda it, n: 0.1 + 0.02 * it,
+}
+
+
+def test_plot_command_draws_every_metric_of_every_run(tmp_path, capsys, monkeypatch):
+    figures = []
+    save = plots._save
+
+    def keep(fig, out):
+        figures.append(fig)
+        return save(fig, out)
+
+    monkeypatch.setattr(plots, "_save", keep)
     a = write_metrics(tmp_path / "run_a", seed=0)
     b = write_metrics(tmp_path / "run_b", iterations=8, eval_every=2, seed=1)
     out = tmp_path / "plots" / "curves.png"
     assert main(["plot", str(a), str(b), "--out", str(out), "--x", "samples"]) == 0
     assert out.is_file() and out.stat().st_size > 1000
     assert "wrote" in capsys.readouterr().out
-    img = read_png(out)
-    assert_non_blank(img)
-    # panels: eval_success, eval_gt_err, reward, r_gp, r_gr -> 2 rows x 3 columns of 5x3.2 in
-    assert img.shape[1] == 1500 and img.shape[0] == 640
+    assert_non_blank(read_png(out))
+
+    (fig,) = figures
+    panels = [ax for ax in fig.axes if ax.axison]
+    assert len(fig.axes) == 6  # a 2 x 3 grid, the last cell empty
+    assert [ax.get_title() for ax in panels] == ["eval_success", "eval_gt_err", "reward", "r_gp",
+                                                 "r_gr"]  # fmt: skip
+    for ax in panels:
+        key = ax.get_title()
+        assert ax.get_xlabel() == "samples"
+        lines = {line.get_label(): line for line in ax.get_lines()}
+        assert set(lines) == {"run_a", "run_b"}
+        for name, n, every in (("run_a", 12, 3), ("run_b", 8, 2)):
+            its = np.arange(1, n + 1)
+            if key.startswith("eval"):
+                its = its[its % every == 0]  # evaluations only where the run made them
+            np.testing.assert_array_equal(lines[name].get_xdata(), 512 * its)
+            if key in CURVES:
+                np.testing.assert_allclose(lines[name].get_ydata(), CURVES[key](its, n))
 
 
 def test_plot_functions_and_missing_metrics(tmp_path):

@@ -17,11 +17,6 @@ T = 20
 RAW = Path(__file__).resolve().parent.parent / "data" / "raw" / "accad_female1"
 
 
-@pytest.fixture(scope="module")
-def model():
-    return humanoid.load_model()
-
-
 def _standing_qpos(speed_x=0.0):
     qpos = np.zeros((T, humanoid.NQ))
     qpos[:, 0] = speed_x * np.arange(T) / FPS

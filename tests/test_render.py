@@ -3,10 +3,10 @@
 import os
 import subprocess
 import sys
-import zlib
 from pathlib import Path
 
 import numpy as np
+import PIL.Image
 import pytest
 
 from polymimic.errors import UserError
@@ -107,18 +107,24 @@ def test_ghost_and_labels(backend, clip):
 def test_png_roundtrip(backend, clip, tmp_path):
     img = render.render_reference(clip, None, width=W, height=H, return_frames=True)["images"][3]
     path = render.save_frame_png(img, tmp_path / "frame.png")
-    data = path.read_bytes()
-    assert data[:8] == b"\x89PNG\r\n\x1a\n"
-    # Decode our own (single IDAT, filter 0) PNG and compare.
-    assert data[12:16] == b"IHDR"
-    w, h = int.from_bytes(data[16:20], "big"), int.from_bytes(data[20:24], "big")
-    assert (w, h) == (W, H)
-    start = data.index(b"IDAT") + 4
-    length = int.from_bytes(data[start - 8 : start - 4], "big")
-    raw = np.frombuffer(zlib.decompress(data[start : start + length]), np.uint8)
-    rows = raw.reshape(H, 1 + 3 * W)
-    assert np.all(rows[:, 0] == 0)
-    np.testing.assert_array_equal(rows[:, 1:].reshape(H, W, 3), img)
+    assert path == tmp_path / "frame.png" and [p.name for p in tmp_path.iterdir()] == [path.name]
+    with PIL.Image.open(path) as png:
+        assert png.format == "PNG" and png.mode == "RGB"
+        np.testing.assert_array_equal(np.asarray(png), img)
+    with pytest.raises(ValueError, match="uint8"):
+        render.save_frame_png(img.astype(np.float32), tmp_path / "bad.png")
+    assert not (tmp_path / "bad.png").exists()
+
+
+def test_png_keeps_grey_and_alpha(tmp_path):
+    rng = np.random.default_rng(0)
+    for shape, mode in (((5, 7), "L"), ((5, 7, 1), "L"), ((5, 7, 4), "RGBA")):
+        img = rng.integers(0, 256, shape, dtype=np.uint8)
+        want = img[..., 0] if shape[-1] == 1 else img
+        path = render.save_frame_png(img, tmp_path / f"{len(shape)}{mode}.png")
+        with PIL.Image.open(path) as png:
+            assert png.mode == mode
+            np.testing.assert_array_equal(np.asarray(png), want)
 
 
 def test_failure_leaves_no_partial_file(backend, clip, tmp_path, monkeypatch):

@@ -17,11 +17,6 @@ WALK = Path(__file__).resolve().parent.parent / "data/raw/accad_female1/Female1_
 
 
 @pytest.fixture(scope="module")
-def model():
-    return humanoid.load_model()
-
-
-@pytest.fixture(scope="module")
 def fk(model):
     return rt.TorchFK(model)
 

@@ -1,11 +1,8 @@
 """Policy rollouts and `polymimic render`: a tiny PPO checkpoint on a synthetic walk clip.
 
-The helpers here (a temp POLYMIMIC_DATA with a synthetic "walk" clip, a tiny checkpoint made
-by PPOTrainer) are shared with tests/test_export.py and tests/test_viewer.py.
+The checkpoint, its POLYMIMIC_DATA folder and the walk clip are conftest.py's fixtures.
 """
 
-import argparse
-import dataclasses
 import math
 
 import numpy as np
@@ -13,75 +10,9 @@ import pytest
 
 from polymimic import humanoid
 from polymimic.errors import UserError
-from polymimic.motion.clip import save_clip
-
-CLIP_FRAMES = 31  # 1 s at 30 fps: 30 control steps
 
 
-def walk_clip(num_frames: int = CLIP_FRAMES):
-    from polymimic.viz.render import demo_clip
-
-    return dataclasses.replace(demo_clip(num_frames), name="walk")
-
-
-def make_data_dir(root):
-    """A POLYMIMIC_DATA folder whose spec names one clip, 'walk', imported as a synthetic walk."""
-    root.mkdir(parents=True, exist_ok=True)
-    (root / "dataset.toml").write_text('[[clip]]\nname = "walk"\nsource = "raw/walk.bvh"\n')
-    save_clip(walk_clip(), root / "clips" / "walk.npz")
-    return root
-
-
-def make_checkpoint(run_dir, overrides=()):
-    """A real checkpoint from PPOTrainer ("tiny" preset, one collect + PPO update, no eval).
-
-    Needs POLYMIMIC_DATA pointing at make_data_dir's folder.
-    """
-    from polymimic.learn.config import make_config
-    from polymimic.learn.ppo import RolloutBuffer
-    from polymimic.learn.train import PPOTrainer
-
-    cfg = make_config("tiny", list(overrides), clips=("walk",))
-    cfg.threads = 1
-    trainer = PPOTrainer(cfg, run_dir, show_progress=False)
-    env = trainer.env
-    buf = RolloutBuffer(cfg.ppo.horizon, cfg.num_envs, env.obs_dim, env.act_dim)
-    trainer.collect(buf, env.reset())
-    trainer.ppo.update(buf)
-    trainer.tb.close()
-    return trainer.save()
-
-
-def cli(argv) -> int:
-    """Run one of polymimic.cli_viz's commands as `polymimic` would (UserError -> 2)."""
-    from polymimic import cli_viz
-
-    parser = argparse.ArgumentParser(prog="polymimic")
-    cli_viz.add_commands(parser.add_subparsers(dest="command", required=True))
-    args = parser.parse_args(argv)
-    try:
-        args.func(args)
-    except UserError as e:
-        print(f"polymimic: error: {e}")
-        return 2
-    return 0
-
-
-@pytest.fixture(scope="module")
-def data_dir(tmp_path_factory):
-    root = make_data_dir(tmp_path_factory.mktemp("data"))
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setenv("POLYMIMIC_DATA", str(root))
-        yield root
-
-
-@pytest.fixture(scope="module")
-def checkpoint(data_dir, tmp_path_factory):
-    # residual actions: a near-zero policy holds the reference pose, so the body walks a bit
-    return make_checkpoint(tmp_path_factory.mktemp("run") / "run", ["env.action_mode=residual"])
-
-
-def test_rollout_follows_the_evaluator_protocol(checkpoint):
+def test_rollout_follows_the_evaluator_protocol(checkpoint, walk_clip):
     from polymimic.viz.rollout import load_policy, rollout_policy
 
     policy = load_policy(checkpoint)
@@ -119,7 +50,7 @@ def test_rollout_follows_the_evaluator_protocol(checkpoint):
         rollout_policy(policy, "walk", seconds=-1)
 
 
-def test_render_command_writes_a_video_with_ghost_and_labels(checkpoint, tmp_path, capsys):
+def test_render_command_writes_a_video_with_ghost_and_labels(checkpoint, cli, tmp_path, capsys):
     from polymimic.viz import render
     from polymimic.viz.rollout import render_policy
 
@@ -154,7 +85,7 @@ def test_render_command_writes_a_video_with_ghost_and_labels(checkpoint, tmp_pat
     assert math.isfinite(info["gt_err_mean"]) and isinstance(info["success"], bool)
 
 
-def test_render_command_errors(checkpoint, tmp_path):
+def test_render_command_errors(checkpoint, cli, tmp_path):
     assert cli(["render", "--checkpoint", str(tmp_path / "none.pt")]) == 2
     assert cli(["render", "--checkpoint", str(checkpoint), "--clip", "nope"]) == 2
     assert not list(tmp_path.iterdir())

@@ -1,7 +1,5 @@
 """The mujoco.batch backend: actuation, kinematics/velocity conventions, stability, divergence."""
 
-import math
-
 import mujoco
 import numpy as np
 import pytest
@@ -11,17 +9,6 @@ from polymimic import humanoid
 from polymimic.errors import UserError
 from polymimic.sim.base import SimBackend, SimConfig
 from polymimic.sim.cpu import CpuSim, build_model, check_actuators
-
-
-def random_states(model, n, seed=0, joint_std=0.3, vel_std=1.0):
-    rng = np.random.default_rng(seed)
-    q = np.tile(model.qpos0, (n, 1))
-    q[:, :2] += rng.normal(0, 2.0, (n, 2))
-    q[:, 7:] += rng.normal(0, joint_std, (n, humanoid.NUM_DOF))
-    yaw = rng.uniform(-math.pi, math.pi, n)
-    q[:, 3], q[:, 6] = np.cos(yaw / 2), np.sin(yaw / 2)
-    qv = rng.normal(0, vel_std, (n, humanoid.NV))
-    return torch.tensor(q), torch.tensor(qv)
 
 
 def test_actuators_have_unit_gear_and_tabulated_gains():
@@ -35,7 +22,7 @@ def test_actuators_have_unit_gear_and_tabulated_gains():
         check_actuators(model)
 
 
-def test_ctrl_is_the_pd_target_in_radians():
+def test_ctrl_is_the_pd_target_in_radians(random_states):
     sim = CpuSim(1)
     q, qv = random_states(sim.model, 1, joint_std=0.0, vel_std=0.0)
     sim.set_state([0], q, qv)
@@ -70,7 +57,7 @@ def test_sim_config_defaults_and_validation():
         CpuSim(0)
 
 
-def test_kinematics_and_velocities_match_mujoco():
+def test_kinematics_and_velocities_match_mujoco(random_states):
     """Body origin velocities equal mj_objectVelocity(mjOBJ_XBODY), after set_state and step."""
     n = 3
     sim = CpuSim(n)
@@ -102,7 +89,7 @@ def test_state_views_are_zero_copy():
     assert sim.qpos.dtype == torch.float64 and sim.body_pos.dtype == torch.float32
 
 
-def test_pd_holds_a_reference_pose_without_divergence():
+def test_pd_holds_a_reference_pose_without_divergence(random_states):
     """Hold the standing pose (targets = its hinge angles) for 3 s: no divergence, no blow-up."""
     n = 4
     sim = CpuSim(n)
@@ -119,7 +106,7 @@ def test_pd_holds_a_reference_pose_without_divergence():
     assert torch.isfinite(sim.body_pos).all()
 
 
-def test_divergence_resets_only_that_env_and_is_counted():
+def test_divergence_resets_only_that_env_and_is_counted(random_states):
     n = 4
     sim, twin = CpuSim(n), CpuSim(n)
     q, qv = random_states(sim.model, n)

@@ -11,8 +11,6 @@ forces 3.5e-3 N m. Asserted with ~30x headroom. (A chaotic fall amplifies the fp
 the same clip at full amplitude knocks 3 of 4 envs over and they end 9e-3 apart in qpos.)
 """
 
-import math
-
 import mujoco
 import numpy as np
 import pytest
@@ -61,17 +59,6 @@ def standing_motion(amp: float = 0.5):
         return lib.state(clip, t0 + (k + 1) * CFG.control_dt).dof_pos.float() * amp
 
     return q, qv, targets
-
-
-def random_states(n, seed=0):
-    model = humanoid.load_model()
-    rng = np.random.default_rng(seed)
-    q = np.tile(model.qpos0, (n, 1))
-    q[:, :2] += rng.normal(0, 2.0, (n, 2))
-    q[:, 7:] += rng.normal(0, 0.3, (n, humanoid.NUM_DOF))
-    yaw = rng.uniform(-math.pi, math.pi, n)
-    q[:, 3], q[:, 6] = np.cos(yaw / 2), np.sin(yaw / 2)
-    return torch.tensor(q), torch.tensor(rng.normal(0, 1.0, (n, humanoid.NV)))
 
 
 def max_err(a, b) -> float:
@@ -128,14 +115,14 @@ def test_parity_with_the_cpu_backend(sim, cpu):
     assert float(cpu.qpos[:, 2].min()) > 0.8  # still standing: the comparison is not of a fall
 
 
-def test_set_state_of_a_subset(sim, cpu):
-    q, qv = random_states(N, seed=1)
+def test_set_state_of_a_subset(sim, cpu, random_states):
+    q, qv = random_states(sim.model, N, seed=1)
     all_ids = torch.arange(N)
     sim.set_state(all_ids, q, qv)
     cpu.set_state(all_ids, q, qv)
     sim.step(q[:, 7:].float().to(sim.device))  # move everyone, fill warm starts and time
     before_q, before_pos = sim.qpos.clone(), sim.body_pos.clone()
-    q2, qv2 = random_states(N, seed=2)
+    q2, qv2 = random_states(sim.model, N, seed=2)
     sub = torch.tensor([1, 3])
     sim.set_state(sub, q2[sub], qv2[sub])
     cpu.set_state(sub, q2[sub], qv2[sub])
@@ -160,10 +147,10 @@ def test_set_state_of_a_subset(sim, cpu):
     assert max_err(sim.body_pos[sub], cpu.body_pos[sub]) < 1e-5
 
 
-def test_body_velocities_are_those_of_the_body_origin(sim):
+def test_body_velocities_are_those_of_the_body_origin(sim, random_states):
     """Same convention as cpu.py: mj_objectVelocity(mjOBJ_XBODY), world frame, after set_state
     and after a step."""
-    q, qv = random_states(N, seed=3)
+    q, qv = random_states(sim.model, N, seed=3)
     sim.set_state(torch.arange(N), q, qv)
     data = mujoco.MjData(sim.model)
     res = np.zeros(6)
@@ -185,9 +172,9 @@ def test_body_velocities_are_those_of_the_body_origin(sim):
                 np.testing.assert_allclose(sim.body_lin_vel[i, b].cpu(), res[3:], atol=1e-4)
 
 
-def test_divergence_resets_only_that_env_and_is_counted(sim):
+def test_divergence_resets_only_that_env_and_is_counted(sim, random_states):
     twin = WarpSim(N, CFG, device=sim.device, graphs=False)  # also: graphs == eager
-    q, qv = random_states(N, seed=4)
+    q, qv = random_states(sim.model, N, seed=4)
     for s in (sim, twin):
         s.set_state(torch.arange(N), q, qv)
     count = sim.divergence_count
@@ -212,8 +199,8 @@ def test_divergence_resets_only_that_env_and_is_counted(sim):
     assert not sim.step(tgt).any()
 
 
-def test_reset_by_mask(sim):
-    q, qv = random_states(N, seed=5)
+def test_reset_by_mask(sim, random_states):
+    q, qv = random_states(sim.model, N, seed=5)
     sim.set_state(torch.arange(N), q, qv)
     sim.reset(torch.tensor([1]))
     qpos0 = torch.as_tensor(sim.model.qpos0, dtype=torch.float32, device=sim.device)

@@ -21,17 +21,6 @@ def clip():
     return demo_clip()
 
 
-@pytest.fixture(scope="module")
-def library(clip):
-    return MotionLibrary([clip])
-
-
-@pytest.fixture(scope="module")
-def library2(clip):
-    other = demo_clip("demo_short", seconds=1.0)
-    return MotionLibrary([clip, other])
-
-
 def test_shapes_layout_and_info(library):
     env = TrackingEnv(library, 4, TrackingEnvConfig(num_future=2))
     obs = env.reset()
@@ -196,6 +185,8 @@ def test_seeded_resets_are_reproducible(library):
     a = TrackingEnv(library, 6, TrackingEnvConfig(seed=11)).reset()
     b = TrackingEnv(library, 6, TrackingEnvConfig(seed=11)).reset()
     torch.testing.assert_close(a, b)
+    other = TrackingEnv(library, 6, TrackingEnvConfig(seed=12)).reset()
+    assert not torch.allclose(a, other)  # the seed is used: other RSI draws
 
 
 def test_rsi_start_share(library):

@@ -17,9 +17,7 @@ import pytest
 from polymimic import humanoid
 from polymimic.viz import viewer as V
 
-pytest.importorskip("viser", reason="the viewer needs viser: pip install viser")
-
-from test_rollout_render import make_checkpoint, make_data_dir, walk_clip  # noqa: E402
+pytest.importorskip("viser", reason="the viewer needs viser: pip install polymimic[viewer]")
 
 BODIES = humanoid.BODY_NAMES
 
@@ -29,26 +27,48 @@ def signed_volume(verts, faces):
     return float(np.einsum("ij,ij->i", a, np.cross(b, c)).sum() / 6.0)
 
 
-def test_meshes_are_closed_outward_and_the_right_size():
-    r, h = 0.05, 0.2
-    verts, faces = V.capsule_mesh(r, h)
-    exact = math.pi * r * r * 2 * h + 4 / 3 * math.pi * r**3
-    assert 0.97 * exact < signed_volume(verts, faces) < exact  # inscribed polygon: a bit less
-    edges = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), 1)
-    _, counts = np.unique(edges, axis=0, return_counts=True)
-    assert np.all(counts == 2)  # closed: every edge shared by exactly two triangles
-    assert np.abs(verts[:, 2]).max() == pytest.approx(h + r)
+def assert_closed_and_oriented(verts, faces):
+    """Every edge (vertices matched by position) is used once in each direction."""
+    _, same = np.unique(np.round(verts, 6), axis=0, return_inverse=True)
+    f = same.reshape(-1)[faces]
+    directed = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+    assert len(np.unique(directed, axis=0)) == len(directed)
+    assert {tuple(e) for e in directed} == {tuple(e) for e in directed[:, ::-1]}
 
-    verts, faces = V.box_mesh([0.1, 0.2, 0.3])
-    assert signed_volume(verts, faces) == pytest.approx(8 * 0.1 * 0.2 * 0.3)
-    np.testing.assert_allclose(np.abs(verts).max(0), [0.1, 0.2, 0.3])
 
-    model = humanoid.load_model()
+def test_geom_meshes_fill_their_geoms(model):
     kinds = {int(model.geom_type[model.geom(n).id]) for n in BODIES}
     assert kinds == {int(mujoco.mjtGeom.mjGEOM_BOX), int(mujoco.mjtGeom.mjGEOM_CAPSULE)}
-    for name in BODIES:  # every humanoid geom has a mesh
-        v, f = V.geom_mesh(model, model.geom(name).id)
-        assert signed_volume(v, f) > 0
+    for name in BODIES:
+        gid = model.geom(name).id
+        verts, faces = V.geom_mesh(model, gid)
+        assert verts.dtype == np.float32 and faces.dtype == np.uint32 and faces.shape[1] == 3
+        assert_closed_and_oriented(verts, faces)
+        size = model.geom_size[gid].astype(np.float64)
+        if model.geom_type[gid] == mujoco.mjtGeom.mjGEOM_BOX:  # half-sizes along the geom axes
+            np.testing.assert_allclose(verts.max(0), size, rtol=1e-6)
+            np.testing.assert_allclose(verts.min(0), -size, rtol=1e-6)
+            assert signed_volume(verts, faces) == pytest.approx(8 * np.prod(size), rel=1e-5)
+        else:  # capsule along z: radius, half-length of the cylinder
+            r, h = size[0], size[1]
+            np.testing.assert_allclose(verts.max(0), [r, r, h + r], rtol=1e-6)
+            np.testing.assert_allclose(verts.min(0), [-r, -r, -h - r], rtol=1e-6)
+            assert np.linalg.norm(verts[:, :2], axis=1).max() == pytest.approx(r, rel=1e-6)
+            exact = math.pi * r * r * 2 * h + 4 / 3 * math.pi * r**3
+            assert 0.96 * exact < signed_volume(verts, faces) < exact  # inscribed: a bit less
+
+
+def test_sphere_mesh_and_undrawn_geoms():
+    m = mujoco.MjModel.from_xml_string(
+        '<mujoco><worldbody><geom type="sphere" size="0.1"/>'
+        '<geom type="cylinder" size="0.1 0.2"/></worldbody></mujoco>'
+    )
+    verts, faces = V.geom_mesh(m, 0)
+    assert_closed_and_oriented(verts, faces)
+    np.testing.assert_allclose(np.linalg.norm(verts, axis=1), 0.1, rtol=1e-6)
+    assert 0.96 * 4 / 3 * math.pi * 0.1**3 < signed_volume(verts, faces) < 4 / 3 * math.pi * 0.1**3
+    with pytest.raises(ValueError, match="does not draw"):
+        V.geom_mesh(m, 1)
 
 
 def wait_until(cond, timeout=5.0):
@@ -61,7 +81,7 @@ def wait_until(cond, timeout=5.0):
 
 
 @pytest.fixture
-def ref_viewer():
+def ref_viewer(walk_clip):
     slow = walk_clip(61)
     slow.name = "walk_long"
     v = V.start_viewer(clips=[walk_clip(), slow], port=0, block=False, verbose=False)
@@ -112,14 +132,6 @@ def test_reference_viewer_scene_and_playback(ref_viewer):
     assert v.frame == stopped and v.gui_play.label == "Play"
     with pytest.raises(Exception, match="not in this viewer"):
         v.select("nope")
-
-
-@pytest.fixture(scope="module")
-def checkpoint(tmp_path_factory):
-    root = make_data_dir(tmp_path_factory.mktemp("data"))
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setenv("POLYMIMIC_DATA", str(root))
-        yield make_checkpoint(tmp_path_factory.mktemp("run") / "run", ["env.action_mode=residual"])
 
 
 @pytest.fixture(scope="module")

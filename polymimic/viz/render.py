@@ -50,13 +50,12 @@ if not _USER_GL and sys.platform.startswith("linux") and _egl_libraries_load():
     os.environ["MUJOCO_GL"] = "egl"
 
 import math  # noqa: E402
-import struct  # noqa: E402
 import time  # noqa: E402
-import zlib  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
+import PIL.Image  # noqa: E402  # Pillow: matplotlib's own image library
 
 from polymimic import humanoid  # noqa: E402
 from polymimic.errors import UserError  # noqa: E402
@@ -311,31 +310,6 @@ def _write_mp4(tmp: str, frames, width: int, height: int, fps: float) -> int:
     return n
 
 
-def _png_bytes(image: np.ndarray) -> bytes:
-    img = np.ascontiguousarray(image, dtype=np.uint8)
-    if img.ndim == 2:
-        img = img[..., None]
-    h, w, c = img.shape
-    color_type = {1: 0, 3: 2, 4: 6}[c]
-    raw = b"".join(b"\x00" + img[y].tobytes() for y in range(h))  # filter 0 on each row
-
-    def chunk(kind: bytes, body: bytes) -> bytes:
-        return (
-            struct.pack(">I", len(body))
-            + kind
-            + body
-            + struct.pack(">I", zlib.crc32(kind + body) & 0xFFFFFFFF)
-        )
-
-    header = struct.pack(">IIBBBBB", w, h, 8, color_type, 0, 0, 0)
-    return (
-        b"\x89PNG\r\n\x1a\n"
-        + chunk(b"IHDR", header)
-        + chunk(b"IDAT", zlib.compress(raw, 6))
-        + chunk(b"IEND", b"")
-    )
-
-
 def save_frame_png(image: np.ndarray, path: str | Path) -> Path:
     """Write one (H, W, 3|4) uint8 frame, e.g. ``render_rollout(...)["images"][0]``, as PNG."""
     image = np.asarray(image)
@@ -345,14 +319,12 @@ def save_frame_png(image: np.ndarray, path: str | Path) -> Path:
         or (image.ndim == 3 and image.shape[2] not in (1, 3, 4))
     ):
         raise ValueError(f"expected an (H, W, 3) uint8 image, got {image.shape} {image.dtype}")
+    if image.ndim == 3 and image.shape[2] == 1:
+        image = image[..., 0]
+    picture = PIL.Image.fromarray(np.ascontiguousarray(image))  # L, RGB or RGBA from the shape
+
     path = Path(path)
-    data = _png_bytes(image)
-
-    def write(tmp):
-        Path(tmp).write_bytes(data)
-        os.chmod(tmp, 0o666 & ~_UMASK)
-
-    atomic_write(path, write)
+    atomic_write(path, lambda tmp: picture.save(tmp, format="PNG"))
     return path
 
 

@@ -2,7 +2,8 @@
 
 ``polymimic view [--checkpoint X] [--clip ...]`` serves a page on http://127.0.0.1:8080 (other
 addresses only with ``--host``). The humanoid is drawn from the MuJoCo model itself: one mesh
-per geom (capsules and boxes, built here), posed every frame from MuJoCo's forward kinematics.
+per geom (capsules and boxes, meshed by trimesh), posed every frame from MuJoCo's forward
+kinematics.
 
 - Without a checkpoint the clip's kinematic reference is shown as the solid character.
 - With a checkpoint, each clip's policy rollout (the evaluator's protocol, see
@@ -16,7 +17,6 @@ per geom (capsules and boxes, built here), posed every frame from MuJoCo's forwa
 
 from __future__ import annotations
 
-import math
 import threading
 import time
 from dataclasses import dataclass, field
@@ -40,72 +40,28 @@ DEFAULT_PORT = 8080
 # --------------------------------------------------------------------------------------------
 # Geometry: triangle meshes of MuJoCo's primitive geoms, in the geom's own frame
 
-
-def capsule_mesh(radius: float, half_length: float, segments: int = 20, rings: int = 6):
-    """(V, 3) vertices and (F, 3) outward-facing triangles of a capsule along z.
-
-    MuJoCo's capsule: a cylinder of ``radius`` from z = -half_length to +half_length capped by
-    two hemispheres. Latitude rings run from the top pole down to the bottom pole.
-    """
-    lat_top = np.linspace(0.0, 0.5 * math.pi, rings + 1)[1:]  # polar angles, top cap
-    lat_bot = np.linspace(0.5 * math.pi, math.pi, rings + 1)[:-1]  # bottom cap
-    lon = np.linspace(0.0, 2.0 * math.pi, segments, endpoint=False)
-    rows = []
-    for lats, z0 in ((lat_top, half_length), (lat_bot, -half_length)):
-        for a in lats:
-            ring = np.stack(
-                [radius * math.sin(a) * np.cos(lon), radius * math.sin(a) * np.sin(lon)], axis=-1
-            )
-            rows.append(np.column_stack([ring, np.full(segments, z0 + radius * math.cos(a))]))
-    top = np.array([[0.0, 0.0, half_length + radius]])
-    bottom = np.array([[0.0, 0.0, -half_length - radius]])
-    verts = np.concatenate([top, *rows, bottom])
-    n_rings = len(rows)
-    j = np.arange(segments)
-    jn = (j + 1) % segments
-    faces = [np.column_stack([np.zeros(segments, int), 1 + j, 1 + jn])]  # top fan
-    for r in range(n_rings - 1):
-        a, b = 1 + r * segments, 1 + (r + 1) * segments
-        faces.append(np.column_stack([a + j, b + j, b + jn]))
-        faces.append(np.column_stack([a + j, b + jn, a + jn]))
-    last = 1 + (n_rings - 1) * segments
-    pole = len(verts) - 1
-    faces.append(np.column_stack([np.full(segments, pole), last + jn, last + j]))  # bottom fan
-    return verts.astype(np.float32), np.concatenate(faces).astype(np.uint32)
-
-
-def box_mesh(half_sizes):
-    """(24, 3) vertices and (12, 3) outward triangles of a box; 4 own vertices per face, so
-    smooth shading keeps the edges sharp."""
-    h = np.asarray(half_sizes, dtype=np.float64)
-    verts, faces = [], []
-    for axis in range(3):
-        for sign in (1.0, -1.0):
-            u, v = (axis + 1) % 3, (axis + 2) % 3  # (u, v, axis) is right-handed
-            corners = []
-            for cu, cv in ((-1, -1), (1, -1), (1, 1), (-1, 1)):
-                p = np.zeros(3)
-                p[axis] = sign * h[axis]
-                p[u] = cu * h[u]
-                p[v] = cv * h[v] * sign  # mirror on the negative face keeps CCW outward
-                corners.append(p)
-            base = len(verts)
-            verts.extend(corners)
-            faces += [[base, base + 1, base + 2], [base, base + 2, base + 3]]
-    return np.asarray(verts, dtype=np.float32), np.asarray(faces, dtype=np.uint32)
+# (latitude, longitude) sections of a capsule's profile and of its revolution: 6 rings per cap,
+# 20 around; the inscribed polyhedron holds 97-98% of the true volume
+CAPSULE_SECTIONS = (12, 20)
 
 
 def geom_mesh(model: mujoco.MjModel, geom_id: int):
-    """Mesh of a box or capsule geom in its own frame."""
+    """(V, 3) float32 vertices and (F, 3) uint32 outward triangles of a box, capsule or sphere
+    geom, centred in the geom's frame: a capsule along z (MuJoCo's size = radius, half-length
+    of the cylinder), a box of half-sizes ``size``."""
+    import trimesh  # comes with viser in the optional viewer extra
+
     size = model.geom_size[geom_id]
-    kind = model.geom_type[geom_id]
+    kind = mujoco.mjtGeom(int(model.geom_type[geom_id]))
     if kind == mujoco.mjtGeom.mjGEOM_BOX:
-        return box_mesh(size)
-    if kind == mujoco.mjtGeom.mjGEOM_CAPSULE:
-        return capsule_mesh(float(size[0]), float(size[1]))
-    if kind == mujoco.mjtGeom.mjGEOM_SPHERE:
-        return capsule_mesh(float(size[0]), 0.0)
-    raise ValueError(f"geom {geom_id} has a type the viewer does not draw ({kind})")
+        mesh = trimesh.creation.box(extents=2.0 * size)
+        mesh.unmerge_vertices()  # own vertices per face: smooth shading keeps the edges sharp
+    elif kind in (mujoco.mjtGeom.mjGEOM_CAPSULE, mujoco.mjtGeom.mjGEOM_SPHERE):
+        half_length = float(size[1]) if kind == mujoco.mjtGeom.mjGEOM_CAPSULE else 0.0
+        mesh = trimesh.creation.capsule(2.0 * half_length, float(size[0]), CAPSULE_SECTIONS)
+    else:
+        raise ValueError(f"geom {geom_id} has a type the viewer does not draw ({kind})")
+    return mesh.vertices.astype(np.float32), mesh.faces.astype(np.uint32)
 
 
 def geom_quats(data: mujoco.MjData, geom_ids) -> np.ndarray:
