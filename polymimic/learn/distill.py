@@ -12,32 +12,19 @@ from __future__ import annotations
 
 import copy
 import json
-import math
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
-from tqdm import tqdm
 
 from polymimic import humanoid
 from polymimic.errors import UserError
 from polymimic.learn import distributed
-from polymimic.learn.config import TrainConfig, _merge, config_to_dict, parse_override
-from polymimic.learn.train import (
-    MetricsLog,
-    _to_cpu,
-    build_actor,
-    env_device,
-    improves,
-    make_env,
-    progress_state,
-    record_best,
-    restore_progress,
-)
-from polymimic.policy.checkpoint import load_checkpoint, save_checkpoint
+from polymimic.learn.config import TrainConfig, _merge, config_to_dict
+from polymimic.learn.train import build_actor, env_device, make_env
+from polymimic.learn.trainer import Schedule, Trainer, apply_overrides, to_cpu
+from polymimic.policy.checkpoint import load_checkpoint
 from polymimic.policy.networks import Actor, PolicyConfig, gaussian_log_prob
-from polymimic.utils import atomic_write
 
 
 class ExpertBank:
@@ -148,7 +135,7 @@ DISTILL_PRESETS: dict[str, dict] = {
 }  # fmt: skip
 
 
-class DistillTrainer:
+class DistillTrainer(Trainer):
     """Rolls out, labels, aggregates and fits; data-parallel under ``torchrun`` like PPOTrainer.
 
     Each rank owns its environments and its own aggregation dataset; gradients are averaged and
@@ -158,6 +145,8 @@ class DistillTrainer:
     resumed student's rollouts.
     """
 
+    bar_metrics = {"nll": "nll"}
+
     def __init__(
         self,
         cfg: DistillConfig | None,
@@ -166,32 +155,17 @@ class DistillTrainer:
         resume: bool = False,
         overrides: list[str] | None = None,
     ):
-        self.run_dir = Path(run_dir)
-        last = self.run_dir / "checkpoints" / "last.pt"
-        state = None
-        if resume:
-            if not last.exists():
-                raise UserError(f"{last}: nothing to resume (no checkpoint in {self.run_dir})")
-            state = load_checkpoint(last)
-            cfg = distill_config_from_dict(json.loads(state["distill_config"]))
-            for text in overrides or []:  # e.g. a longer max_minutes
-                cfg = _merge(cfg, parse_override(text), f"--set {text}")
-        elif last.exists():
-            raise UserError(
-                f"{self.run_dir}: run folder has a checkpoint; use --resume or a new --run"
-            )
+        super().__init__(run_dir, show_progress)
+        state = self._resume_state(resume)
+        if state is not None:
+            config = distill_config_from_dict(json.loads(state["distill_config"]))
+            cfg = apply_overrides(config, overrides)  # e.g. a longer max_minutes
         cfg.validate()
         self.cfg = cfg
-        self.show_progress = show_progress
         self.bank = ExpertBank.from_checkpoints({c: cfg.experts[c] for c in cfg.clips})
-        if cfg.threads:
-            torch.set_num_threads(cfg.threads)
         self.train_cfg = self._as_train_config()
-        distributed.init_from_env(env_device(self.train_cfg))
-        self.main = distributed.is_main()
-        rank = distributed.rank()
-        torch.manual_seed(cfg.seed + 1000 * rank)
-        self.env = make_env(self.train_cfg, cfg.num_envs, seed_offset=1000 * rank)
+        seed_offset = self._init_process(env_device(self.train_cfg), cfg.threads, cfg.seed)
+        self.env = make_env(self.train_cfg, cfg.num_envs, seed_offset=seed_offset)
         if self.env.obs_layout != self.bank.obs_layout:
             raise UserError("expert observation layout differs from the distillation environment's")
         self.device = self.env.device
@@ -205,21 +179,23 @@ class DistillTrainer:
         self.data_act = torch.zeros(d, self.env.act_dim, device=self.device)
         self.data_n = 0
         self.data_ptr = 0
-        self.iteration = 0
-        self.samples = 0
-        self.wall = 0.0
-        self.best: dict | None = None
         if state is not None:
-            self._restore(state)
+            self._resume(state)
         distributed.broadcast_module(self.student)
-        if not self.main:
-            return
-        self.run_dir.mkdir(parents=True, exist_ok=True)
-        text = json.dumps(config_to_dict(cfg), indent=2, default=str)
-        atomic_write(self.run_dir / "config.json", lambda t: Path(t).write_text(text))
-        self.metrics = MetricsLog(
-            self.run_dir / "metrics.csv", self.iteration if state is not None else None
-        )
+        self._open_run_folder(resumed=state is not None)
+
+    @property
+    def schedule(self) -> Schedule:
+        c = self.cfg  # no sample budget or success rule in distillation
+        return Schedule(c.max_iterations, c.eval_every, c.save_every, max_minutes=c.max_minutes)
+
+    @property
+    def samples_per_rank_iteration(self) -> int:
+        return self.cfg.num_envs * self.cfg.horizon
+
+    @property
+    def progress_label(self) -> str:
+        return f"distill r={self.cfg.dagger_ratio:g}"
 
     def _as_train_config(self) -> TrainConfig:
         c = self.cfg
@@ -231,12 +207,9 @@ class DistillTrainer:
             seed=c.seed,
         )
 
-    def _restore(self, state: dict) -> None:
-        if state.get("obs_layout") != self.env.obs_layout:
-            raise UserError("checkpoint observation layout differs from this environment's")
+    def restore(self, state: dict) -> None:
         self.student.load_state_dict(state["actor"])
         self.opt.load_state_dict(state["opt"])
-        restore_progress(self, state)
 
     def _add(self, obs: torch.Tensor, act: torch.Tensor) -> None:
         n = obs.shape[0]
@@ -315,90 +288,18 @@ class DistillTrainer:
 
         return evaluate_actor(self.student, self.train_cfg, clips=list(self.cfg.clips))
 
-    def save(self, name: str) -> Path:
-        payload = {
+    def payload(self) -> dict:
+        return {
             "kind": "student",
             "config": config_to_dict(self.train_cfg),
             "distill_config": json.dumps(config_to_dict(self.cfg), default=str),
             "clips": list(self.cfg.clips),
             "obs_layout": self.env.obs_layout,
             "sim": self.env.sim_info,
-            "actor": _to_cpu(self.student.state_dict()),
-            "opt": _to_cpu(self.opt.state_dict()),
-            **progress_state(self),
+            "actor": to_cpu(self.student.state_dict()),
+            "opt": to_cpu(self.opt.state_dict()),
         }
-        return save_checkpoint(self.run_dir / "checkpoints" / name, payload)
 
-    def _log_eval(self, row: dict) -> dict:
-        ev = self.evaluate()
-        row.update(eval_success=ev["success"], eval_gt_err=round(ev["gt_err"], 5))
-        if improves(ev, self.best):
-            record_best(self, ev)
-        return ev
-
-    def _stop_reason(self) -> str | None:
-        if self.cfg.max_minutes and self.wall >= self.cfg.max_minutes * 60:
-            return "max_minutes"
-        if self.iteration >= self.cfg.max_iterations:
-            return "max_iterations"
-        return None
-
-    def train(self) -> dict:
-        cfg = self.cfg
-        world = distributed.world_size()
-        obs = self.env.reset()
-        start_wall, t0 = self.wall, time.perf_counter()
-        last_eval: dict = {}
-        bar = tqdm(
-            total=cfg.max_iterations,
-            initial=self.iteration,
-            desc=f"distill r={cfg.dagger_ratio:g}",
-            disable=not (self.show_progress and self.main),
-            dynamic_ncols=True,
-        )
-        stop = self._stop_reason()
-        while stop is None:
-            it0 = time.perf_counter()
-            obs, roll = self.collect(obs)
-            stats = self.update()
-            self.iteration += 1
-            self.samples += cfg.num_envs * cfg.horizon * world
-            self.wall = start_wall + (time.perf_counter() - t0)
-            row = {
-                "iteration": self.iteration,
-                "samples": self.samples,
-                "wall_s": round(self.wall, 2),
-                "samples_per_s": round(
-                    cfg.num_envs * cfg.horizon * world / (time.perf_counter() - it0), 1
-                ),
-                **roll,
-                **stats,
-                "eval_success": "",
-                "eval_gt_err": "",
-            }
-            if self.main:
-                if self.iteration % cfg.eval_every == 0 or self.iteration == cfg.max_iterations:
-                    last_eval = self._log_eval(row)
-                self.metrics.write(row)
-                if self.iteration % cfg.save_every == 0:
-                    self.save("last.pt")
-                stop = self._stop_reason()
-            stop = distributed.broadcast_object(stop)  # wall clocks differ across ranks
-            bar.update(1)
-            bar.set_postfix(
-                nll=f"{stats['nll']:.2f}", succ=f"{last_eval.get('success', math.nan):.2f}"
-            )
-        bar.close()
-        summary = {
-            "stop_reason": stop,
-            "iteration": self.iteration,
-            "samples": self.samples,
-            "wall_s": round(self.wall, 1),
-            "world_size": world,
-            "best": self.best,
-        }
-        if self.main:
-            self.save("last.pt")
-            text = json.dumps(summary, indent=2)
-            atomic_write(self.run_dir / "summary.json", lambda t: Path(t).write_text(text))
-        return summary
+    def iterate(self, obs: torch.Tensor) -> tuple[torch.Tensor, dict]:
+        obs, roll = self.collect(obs)
+        return obs, {**roll, **self.update()}

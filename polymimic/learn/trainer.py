@@ -1,0 +1,405 @@
+"""The training skeleton shared by PPO (stages 1 and 3) and distillation (stage 2).
+
+A run lives in one folder: ``config.json`` (resolved), ``checkpoints/last.pt`` and ``best.pt``
+(atomic), ``metrics.csv``, ``tb/`` (TensorBoard), ``eval_best.json`` and, once finished,
+``summary.json``. ``resume=True`` continues from ``checkpoints/last.pt`` with nothing lost beyond
+it: counters, best evaluation and random state travel in every checkpoint. Under ``torchrun``
+each rank trains on its own environments; rank 0 alone evaluates, logs and writes, and its
+decision to stop is broadcast (wall clocks differ across ranks).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+from tqdm import tqdm
+
+from polymimic.errors import UserError
+from polymimic.learn import distributed
+from polymimic.learn.config import _merge, config_to_dict, parse_override
+from polymimic.policy.checkpoint import load_checkpoint, save_checkpoint
+from polymimic.utils import atomic_write
+
+
+def apply_overrides(cfg, overrides: list[str] | None):
+    """cfg with each ``--set key=value`` applied in order (e.g. a longer budget on resume)."""
+    for text in overrides or []:
+        cfg = _merge(cfg, parse_override(text), f"--set {text}")
+    return cfg
+
+
+@dataclass(frozen=True)
+class Schedule:
+    """When a run evaluates, checkpoints and stops; a budget of 0 is no limit."""
+
+    max_iterations: int
+    eval_every: int
+    save_every: int
+    max_samples: int = 0
+    max_minutes: float = 0.0
+    stop_on_success: bool = False  # stop at an evaluation with success 1 and gt_err <= target
+    target_gt_err: float = 0.0
+
+    def evaluates(self, iteration: int) -> bool:
+        return iteration % self.eval_every == 0 or iteration == self.max_iterations
+
+    def saves(self, iteration: int) -> bool:
+        return iteration % self.save_every == 0
+
+    def stop_reason(
+        self, iteration: int, samples: int, wall_s: float, last_eval: dict
+    ) -> str | None:
+        """Why the run stops after this iteration (None: it goes on)."""
+        if (
+            self.stop_on_success
+            and iteration % self.eval_every == 0
+            and last_eval.get("success") == 1.0
+            and last_eval.get("gt_err", 1.0) <= self.target_gt_err
+        ):
+            return "success"
+        if self.max_samples and samples >= self.max_samples:
+            return "max_samples"
+        if self.max_minutes and wall_s >= self.max_minutes * 60:
+            return "max_minutes"
+        if iteration >= self.max_iterations:
+            return "max_iterations"
+        return None
+
+    def iteration_budget(self, samples_per_iteration: int) -> int:
+        """The iterations the iteration and sample budgets allow, whichever is fewer."""
+        if self.max_samples:
+            return min(self.max_iterations, math.ceil(self.max_samples / samples_per_iteration))
+        return self.max_iterations
+
+    def progress(
+        self,
+        iteration: int,
+        wall_s: float,
+        seconds_per_iteration: float,
+        samples_per_iteration: int,
+    ) -> tuple[float, float, str]:
+        """(position, total, unit) of the budget that binds: iterations ("it"), or elapsed
+        minutes of max_minutes ("min") when at this rate the wall clock ends the run first."""
+        iterations = self.iteration_budget(samples_per_iteration)
+        if self.max_minutes and seconds_per_iteration > 0:
+            left_s = self.max_minutes * 60 - wall_s
+            if iteration + left_s / seconds_per_iteration < iterations:
+                return min(wall_s / 60, self.max_minutes), self.max_minutes, "min"
+        return iteration, iterations, "it"
+
+
+class ProgressBar:
+    """A tqdm bar over iterations, or over minutes while the wall-clock budget binds."""
+
+    MINUTES_FORMAT = "{l_bar}{bar}| {n:.2f}/{total:g} min [{elapsed}{postfix}]"
+
+    def __init__(self, desc: str, total: int, initial: int, disable: bool):
+        self.bar = tqdm(
+            total=total, initial=initial, desc=desc, disable=disable, dynamic_ncols=True
+        )
+        self.unit = "it"
+
+    def show(self, position: float, total: float, unit: str, **postfix) -> None:
+        if self.bar.disable:
+            return
+        if unit != self.unit:
+            self.unit = unit
+            self.bar.bar_format = self.MINUTES_FORMAT if unit == "min" else None
+        self.bar.total = total
+        self.bar.n = position
+        self.bar.set_postfix(postfix)  # redraws
+
+    def close(self) -> None:
+        self.bar.close()
+
+
+def _complete(row: dict) -> bool:
+    """False for a CSV row cut short (a kill mid-append): a missing or an extra field."""
+    return None not in row and None not in row.values()
+
+
+class MetricsLog:
+    """metrics.csv with a fixed header from the first row; truncated to a checkpoint on resume.
+
+    The truncation rewrites the file atomically: a kill during it leaves the old file whole.
+    """
+
+    def __init__(self, path: Path, keep_until_iteration: int | None = None):
+        self.path = Path(path)
+        self.header: list[str] | None = None
+        if self.path.exists() and keep_until_iteration is not None:
+            with open(self.path, newline="") as f:
+                rows = [
+                    r
+                    for r in csv.DictReader(f)
+                    if _complete(r) and int(float(r["iteration"])) <= keep_until_iteration
+                ]
+            if rows:
+                header = self.header = list(rows[0].keys())
+                atomic_write(self.path, lambda tmp: _write_csv(tmp, header, rows))
+            else:
+                self.path.unlink()
+        elif self.path.exists():
+            self.path.unlink()
+
+    def write(self, row: dict) -> None:
+        new = self.header is None
+        if new:
+            self.header = list(row.keys())
+        with open(self.path, "a", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=self.header, extrasaction="ignore")
+            if new:
+                w.writeheader()
+            w.writerow(row)
+
+
+def _write_csv(path, header: list[str], rows: list[dict]) -> None:
+    with open(path, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=header)
+        w.writeheader()
+        w.writerows(rows)
+
+
+def improves(ev: dict, best: dict | None) -> bool:
+    """Higher success rate first, then lower gt_err."""
+    return best is None or (ev["success"], -ev["gt_err"]) > (best["success"], -best["gt_err"])
+
+
+def to_cpu(obj):
+    """A (nested) state dict with every tensor copied to the CPU (a no-op for CPU tensors)."""
+    if isinstance(obj, torch.Tensor):
+        return obj.cpu()
+    if isinstance(obj, dict):
+        return {k: to_cpu(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return type(obj)(to_cpu(v) for v in obj)
+    return obj
+
+
+class Trainer:
+    """One run: its folder, counters, loop, budgets, logs and best checkpoint.
+
+    A subclass's ``__init__`` calls ``super().__init__``, then ``_resume_state`` (before building
+    anything), ``_init_process`` (threads, process group, seed), builds ``cfg``, ``env`` and
+    ``device`` and its networks, calls ``_resume`` when resuming, and ``_open_run_folder`` last.
+    It implements what differs: ``schedule``, ``samples_per_rank_iteration``,
+    ``progress_label``, ``iterate``, ``payload``, ``restore``, ``evaluate`` and, where not every
+    evaluation may become the best, ``is_best_candidate``.
+    """
+
+    bar_metrics: dict[str, str] = {}  # progress-bar label -> metrics-row key
+
+    def __init__(self, run_dir: str | Path, show_progress: bool):
+        self.run_dir = Path(run_dir)
+        self.ckpt_dir = self.run_dir / "checkpoints"
+        self.show_progress = show_progress
+        self.main = True
+        self.iteration = 0
+        self.samples = 0
+        self.wall = 0.0
+        self.best: dict | None = None
+
+    # ---------------------------------------------------------------- what a subclass defines
+    @property
+    def schedule(self) -> Schedule:
+        raise NotImplementedError
+
+    @property
+    def samples_per_rank_iteration(self) -> int:
+        raise NotImplementedError
+
+    @property
+    def progress_label(self) -> str:
+        raise NotImplementedError
+
+    def iterate(self, obs: torch.Tensor) -> tuple[torch.Tensor, dict]:
+        """One collect + update from obs: the next obs and this iteration's metrics columns."""
+        raise NotImplementedError
+
+    def payload(self) -> dict:
+        """The checkpoint's content beyond the counters, every tensor on the CPU."""
+        raise NotImplementedError
+
+    def restore(self, state: dict) -> None:
+        """Load networks and optimisers from a checkpoint of this run."""
+        raise NotImplementedError
+
+    def evaluate(self) -> dict:
+        raise NotImplementedError
+
+    def is_best_candidate(self) -> bool:
+        """Whether the policy evaluated now may become the run's best."""
+        return True
+
+    # ---------------------------------------------------------------- run folder
+    def _resume_state(self, resume: bool) -> dict | None:
+        """``checkpoints/last.pt`` to continue from; refuses a fresh start over a checkpoint."""
+        last = self.ckpt_dir / "last.pt"
+        if resume:
+            if not last.exists():
+                raise UserError(f"{last}: nothing to resume (no checkpoint in {self.run_dir})")
+            return load_checkpoint(last)
+        if last.exists():
+            raise UserError(
+                f"{self.run_dir}: run folder has a checkpoint; use --resume or a new --run"
+            )
+        return None
+
+    def _init_process(self, device: torch.device, threads: int, seed: int) -> int:
+        """Torch threads, the data-parallel process group and this rank's seed; returns the
+        rank's seed offset (each rank's environments differ)."""
+        if threads:
+            torch.set_num_threads(threads)
+        distributed.init_from_env(device)
+        self.main = distributed.is_main()
+        seed_offset = 1000 * distributed.rank()
+        torch.manual_seed(seed + seed_offset)
+        return seed_offset
+
+    def _resume(self, state: dict) -> None:
+        if state.get("obs_layout") != self.env.obs_layout:
+            raise UserError("checkpoint observation layout differs from this environment's")
+        self.restore(state)
+        self._restore_progress(state)
+
+    def _open_run_folder(self, resumed: bool) -> None:
+        """Rank 0: config.json, metrics.csv (cut back to the checkpoint on resume) and tb/."""
+        if not self.main:
+            return
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        text = json.dumps(config_to_dict(self.cfg), indent=2, default=str)
+        atomic_write(self.run_dir / "config.json", lambda t: Path(t).write_text(text))
+        self.metrics = MetricsLog(self.run_dir / "metrics.csv", self.iteration if resumed else None)
+        # imported here: tensorboard is heavy, and only rank 0 of a training run needs it
+        from torch.utils.tensorboard import SummaryWriter
+
+        self.tb = SummaryWriter(str(self.run_dir / "tb"), purge_step=self.iteration or None)
+
+    # ---------------------------------------------------------------- checkpoints
+    def save(self, name: str = "last.pt") -> Path:
+        return save_checkpoint(self.ckpt_dir / name, {**self.payload(), **self._progress_state()})
+
+    def _progress_state(self) -> dict:
+        """Counters, best evaluation and random state, for the checkpoints."""
+        out = {
+            "iteration": self.iteration,
+            "samples": self.samples,
+            "wall_s": self.wall,
+            "best": json.dumps(self.best) if self.best else "",
+            "rng": torch.get_rng_state(),
+        }
+        if self.device.type == "cuda":  # actions and minibatches are drawn on the device
+            out["cuda_rng"] = torch.cuda.get_rng_state(self.device)
+        return out
+
+    def _restore_progress(self, state: dict) -> None:
+        self.iteration = int(state["iteration"])
+        self.samples = int(state["samples"])
+        self.wall = float(state.get("wall_s", 0.0))
+        self.best = json.loads(state["best"]) if state.get("best") else None
+        torch.set_rng_state(state["rng"])
+        if self.device.type == "cuda" and "cuda_rng" in state:
+            torch.cuda.set_rng_state(state["cuda_rng"], self.device)
+
+    def _record_best(self, ev: dict) -> None:
+        """Make ``ev`` the run's best: its summary, ``checkpoints/best.pt``, ``eval_best.json``."""
+        self.best = {
+            "iteration": self.iteration,
+            "samples": self.samples,
+            "wall_s": self.wall,
+            "success": ev["success"],
+            "gt_err": ev["gt_err"],
+        }
+        self.save("best.pt")
+        text = json.dumps(ev, indent=2)
+        atomic_write(self.run_dir / "eval_best.json", lambda t: Path(t).write_text(text))
+
+    # ---------------------------------------------------------------- loop
+    def _log_eval(self, row: dict, final: bool = False) -> dict:
+        """Evaluate into row; a candidate that improves (or, final, the first) becomes best."""
+        ev = self.evaluate()
+        row.update(eval_success=ev["success"], eval_gt_err=round(ev["gt_err"], 5))
+        for name, c in ev["clips"].items():
+            self.tb.add_scalar(f"eval_clip/{name}_gt_err", c["gt_err"], self.iteration)
+        if (final and self.best is None) or (self.is_best_candidate() and improves(ev, self.best)):
+            self._record_best(ev)
+        return ev
+
+    def _log_row(self, row: dict) -> None:
+        for k, v in row.items():
+            if k != "iteration" and isinstance(v, int | float) and math.isfinite(v):
+                self.tb.add_scalar(k, v, self.iteration)
+        self.metrics.write(row)
+
+    def train(self) -> dict:
+        """Iterate until a budget ends the run; rank 0 evaluates, logs and checkpoints."""
+        schedule = self.schedule
+        world = distributed.world_size()
+        samples_per_iteration = self.samples_per_rank_iteration * world
+        obs = self.env.reset()
+        start_iteration, start_wall, t0 = self.iteration, self.wall, time.perf_counter()
+        bar = ProgressBar(
+            self.progress_label,
+            schedule.iteration_budget(samples_per_iteration),
+            self.iteration,
+            disable=not (self.show_progress and self.main),
+        )
+        last_eval: dict = {}
+        stop = schedule.stop_reason(self.iteration, self.samples, self.wall, last_eval)
+        while stop is None:
+            it_start = time.perf_counter()
+            obs, metrics = self.iterate(obs)
+            t_iter = time.perf_counter() - it_start
+            self.iteration += 1
+            self.samples += samples_per_iteration
+            self.wall = start_wall + (time.perf_counter() - t0)
+            row = {
+                "iteration": self.iteration,
+                "samples": self.samples,
+                "wall_s": round(self.wall, 2),
+                "samples_per_s": round(samples_per_iteration / t_iter, 1),
+                **metrics,
+                "eval_success": "",  # filled on evaluation iterations (fixes the CSV header)
+                "eval_gt_err": "",
+            }
+            if self.main:
+                if schedule.evaluates(self.iteration):
+                    last_eval = self._log_eval(row)
+                self._log_row(row)
+                if schedule.saves(self.iteration):
+                    self.save()
+                stop = schedule.stop_reason(self.iteration, self.samples, self.wall, last_eval)
+            stop = distributed.broadcast_object(stop)
+            seconds_per_iteration = (self.wall - start_wall) / (self.iteration - start_iteration)
+            bar.show(
+                *schedule.progress(
+                    self.iteration, self.wall, seconds_per_iteration, samples_per_iteration
+                ),
+                sps=f"{row['samples_per_s']:.0f}",
+                **{label: f"{row[key]:.3f}" for label, key in self.bar_metrics.items()},
+                succ=f"{last_eval.get('success', math.nan):.2f}",
+                gt=f"{last_eval.get('gt_err', math.nan):.3f}",
+            )
+        bar.close()
+        if self.main and self.best is None:  # no evaluation counted: best is the final policy
+            self._log_eval({}, final=True)
+        summary = {
+            "stop_reason": stop,
+            "iteration": self.iteration,
+            "samples": self.samples,
+            "wall_s": round(self.wall, 1),
+            "world_size": world,
+            "best": self.best,
+        }
+        if self.main:
+            self.save()
+            self.tb.close()
+            text = json.dumps(summary, indent=2)
+            atomic_write(self.run_dir / "summary.json", lambda t: Path(t).write_text(text))
+        return summary
