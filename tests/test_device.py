@@ -29,7 +29,7 @@ def _train(tmp_path, name: str, **fields) -> PPOTrainer:
 def _assert_on(trainer: PPOTrainer, device: torch.device) -> None:
     env = trainer.env
     assert env.device == device
-    names = ("clip_ids", "times", "episode_step", "spawn_offset", "_durations", "_grid", "_k",
+    names = ("clip_ids", "times", "episode_step", "spawn_offset", "_durations", "_grid",
              "_next_ref_dof_pos", "_all", "eval_clip_ids", "obs")  # fmt: skip
     for name in names:
         assert getattr(env, name).device == device, name

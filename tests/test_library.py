@@ -1,4 +1,4 @@
-"""MotionLibrary: packed clips, batched interpolated queries, future states, sampling."""
+"""MotionLibrary: packed clips, batched interpolated queries, now and future states, sampling."""
 
 from __future__ import annotations
 
@@ -179,19 +179,23 @@ def test_leading_shapes_broadcast(lib64):
     assert one.qpos.shape == (76,)
 
 
-def test_future_states_alignment(clips, lib64):
+def test_now_and_future_alignment_and_clamping(clips, lib64):
     ids = torch.tensor([0, 1, 2, 0])
     times = torch.tensor([0.0, 0.13, 0.23, 0.3], dtype=torch.float64)
     dt = 1 / 30
-    fut = lib64.future_states(ids, times, 3, dt)
-    assert isinstance(fut, MotionState)
+    now, fut, time_to = lib64.now_and_future(ids, times, 3, dt)
+    assert isinstance(now, MotionState) and isinstance(fut, MotionState)
+    assert now.body_pos.shape == (4, 24, 3) and now.foot_contacts.shape == (4, 4)
     assert fut.body_pos.shape == (4, 3, 24, 3) and fut.foot_contacts.shape == (4, 3, 4)
+    assert time_to.shape == (4, 3) and time_to.dtype == torch.float32
+    want = lib64.state(ids, times)
+    for name in ("qpos", "qvel", "body_pos", "body_quat", "body_ang_vel", "foot_contacts"):
+        torch.testing.assert_close(getattr(now, name), getattr(want, name))
     for k in range(1, 4):
         want = lib64.state(ids, times + k * dt)
         torch.testing.assert_close(fut.body_pos[:, k - 1], want.body_pos)
         torch.testing.assert_close(fut.qpos[:, k - 1], want.qpos)
         torch.testing.assert_close(fut.body_quat[:, k - 1], want.body_quat)
-    now = lib64.state(ids, times)
     assert not torch.allclose(fut.body_pos[0, 0], now.body_pos[0])  # k = 1 is t + dt, not t
     # clip 0 is at frame 0 at t = 0 and 30 fps: k = 1 is exactly its next stored frame
     np.testing.assert_allclose(fut.body_pos[0, 0].numpy(), clips[0].body_pos[1], atol=1e-12)
@@ -200,8 +204,12 @@ def test_future_states_alignment(clips, lib64):
     np.testing.assert_allclose(fut.body_pos[2, 2].numpy(), end, atol=1e-12)
     np.testing.assert_allclose(fut.body_pos[2, 1].numpy(), end, atol=1e-12)
     assert not np.allclose(fut.body_pos[2, 0].numpy(), end)
+    # time to each future frame: k dt, or up to the clip end
+    np.testing.assert_allclose(time_to[:2].numpy(), np.tile([dt, 2 * dt, 3 * dt], (2, 1)))
+    np.testing.assert_allclose(time_to[2].numpy(), [dt, 0.05, 0.05], rtol=1e-6)  # ends 0.28 s
+    np.testing.assert_allclose(time_to[3].numpy(), [dt, 2 * dt, 11 / 30 - 0.3], rtol=1e-6)
     with pytest.raises(ValueError):
-        lib64.future_states(ids, times, 0, dt)
+        lib64.now_and_future(ids, times, 0, dt)
 
 
 def test_sampling(clips):

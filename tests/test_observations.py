@@ -7,16 +7,7 @@ import pytest
 import torch
 
 from polymimic.env import observations as O
-from polymimic.rotations import (
-    heading_quat_inv,
-    quat_conj,
-    quat_from_axis_angle,
-    quat_mul,
-    quat_normalize,
-    quat_rotate,
-    quat_to_matrix,
-    quat_to_tan_norm,
-)
+from polymimic.rotations import heading_angle, matrix_to_quat, quat_normalize, quat_to_matrix
 
 NB = 24
 
@@ -93,18 +84,6 @@ def test_hand_computed_self_obs():
     torch.testing.assert_close(angv[3], torch.tensor([0.0, -1.0, 0.0]), atol=1e-6, rtol=0)
 
 
-def test_wxyz_order():
-    """(0, 1, 0, 0) is 180 deg about x in wxyz; read as xyzw it would be 180 deg about y."""
-    q = torch.tensor([[0.0, 1.0, 0.0, 0.0]])
-    axes = O.quat_tan_norm_axes(q).reshape(-1)
-    torch.testing.assert_close(axes, torch.tensor([1.0, 0, 0, 0, 0, -1]))
-
-
-def test_tan_norm_axes_match_rotations_module():
-    q = quat_normalize(torch.randn(100, 4, generator=torch.Generator().manual_seed(1)))
-    torch.testing.assert_close(O.quat_tan_norm_axes(q).reshape(100, 6), quat_to_tan_norm(q))
-
-
 def test_target_obs_of_the_current_pose():
     """Targets equal to the current pose: zero body offsets, identity relative rotations."""
     pos, quat, lin, ang, *_ = random_scene(n=2, k=1)
@@ -121,28 +100,41 @@ def test_target_obs_of_the_current_pose():
     torch.testing.assert_close(tgt[:, 432], tt[:, 0])
 
 
+def yaw_matrix(angle: torch.Tensor) -> torch.Tensor:
+    """(...,) -> (..., 3, 3) rotations about z."""
+    c, s = torch.cos(angle), torch.sin(angle)
+    zero, one = torch.zeros_like(c), torch.ones_like(c)
+    return torch.stack([c, -s, zero, s, c, zero, zero, zero, one], -1).reshape(*c.shape, 3, 3)
+
+
+def tan_norm(m: torch.Tensor) -> torch.Tensor:
+    """Rotation matrices (..., 3, 3) -> 6D: the x axis (column 0), then the z axis (column 2)."""
+    return torch.cat([m[..., :, 0], m[..., :, 2]], -1)
+
+
 def naive_obs(pos, quat, lin, ang, tpos, tquat, tt):
-    """Straightforward per-formula version (ProtoMotions style) to check the fused kernel."""
+    """Straightforward per-formula version with rotation matrices, to check the fused kernel."""
     n, k = tpos.shape[:2]
-    h = heading_quat_inv(quat[:, 0])  # (N, 4)
-    hb = h[:, None].expand(n, NB, 4)
+    rotmat, tgt_rotmat = quat_to_matrix(quat), quat_to_matrix(tquat)
+    h = yaw_matrix(-heading_angle(quat[:, 0]))  # (N, 3, 3): world -> heading frame
+
+    def heading(v):  # (N, M, 3) world vectors in the heading frame
+        return torch.einsum("nij,nmj->nmi", h, v).reshape(n, -1)
+
     root = pos[:, 0]
-    local = quat_rotate(hb[:, 1:], pos[:, 1:] - root[:, None])
-    rot = quat_to_tan_norm(quat_mul(hb, quat))
     parts = [
         root[:, 2:3],
-        local.reshape(n, -1),
-        rot.reshape(n, -1),
-        quat_rotate(hb, lin).reshape(n, -1),
-        quat_rotate(hb, ang).reshape(n, -1),
+        heading(pos[:, 1:] - root[:, None]),
+        tan_norm(h[:, None] @ rotmat).reshape(n, -1),
+        heading(lin),
+        heading(ang),
     ]
-    hk = h[:, None, None].expand(n, k, NB, 4)
     for f in range(k):
         parts += [
-            quat_rotate(hk[:, f], tpos[:, f] - root[:, None]).reshape(n, -1),
-            quat_rotate(hk[:, f], tpos[:, f] - pos).reshape(n, -1),
-            quat_to_tan_norm(quat_mul(hk[:, f], tquat[:, f])).reshape(n, -1),
-            quat_to_tan_norm(quat_mul(quat_conj(quat), tquat[:, f])).reshape(n, -1),
+            heading(tpos[:, f] - root[:, None]),
+            heading(tpos[:, f] - pos),
+            tan_norm(h[:, None] @ tgt_rotmat[:, f]).reshape(n, -1),
+            tan_norm(rotmat.transpose(-1, -2) @ tgt_rotmat[:, f]).reshape(n, -1),
             tt[:, f : f + 1],
         ]
     return torch.cat(parts, -1)
@@ -157,25 +149,15 @@ def test_rotating_and_translating_the_scene_leaves_obs_unchanged():
     pos, quat, lin, ang, tpos, tquat, tt = random_scene(n=3, k=2, seed=3)
     ref = obs_of(pos, quat, lin, ang, tpos, tquat, tt)
     for angle, shift in ((0.7, (3.0, -2.0, 0.0)), (-2.5, (-10.0, 40.0, 0.0)), (math.pi, (0, 0, 0))):
-        r = yaw(angle)
+        r = quat_to_matrix(yaw(angle))
         sh = torch.tensor(shift)
         moved = (
-            quat_rotate(r.expand(3, NB, 4), pos) + sh,
-            quat_mul(r.expand(3, NB, 4), quat),
-            quat_rotate(r.expand(3, NB, 4), lin),
-            quat_rotate(r.expand(3, NB, 4), ang),
-            quat_rotate(r.expand(3, 2, NB, 4), tpos) + sh,
-            quat_mul(r.expand(3, 2, NB, 4), tquat),
+            pos @ r.T + sh,
+            matrix_to_quat(r @ quat_to_matrix(quat)),
+            lin @ r.T,
+            ang @ r.T,
+            tpos @ r.T + sh,
+            matrix_to_quat(r @ quat_to_matrix(tquat)),
             tt,
         )
         torch.testing.assert_close(obs_of(*moved), ref, atol=5e-5, rtol=1e-4)
-
-
-def test_heading_ignores_pitch_and_roll():
-    """Tilting the root about its own x axis does not change the heading."""
-    base = yaw(0.4)
-    tilt = quat_from_axis_angle(torch.tensor([0.5, 0.0, 0.0]))
-    q = quat_mul(base, tilt)
-    h1 = O.heading_rotation_inv(quat_to_matrix(base)[None])
-    h2 = O.heading_rotation_inv(quat_to_matrix(q)[None])
-    torch.testing.assert_close(h1, h2)

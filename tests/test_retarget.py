@@ -11,7 +11,7 @@ from polymimic import humanoid
 from polymimic.motion import retarget as rt
 from polymimic.motion.bvh import import_bvh, load_bvh_motion
 from polymimic.motion.quality import check_clip, source_for
-from polymimic.rotations import quat_to_matrix
+from polymimic.rotations import axis_angle_to_matrix, quat_to_matrix
 
 WALK = Path(__file__).resolve().parent.parent / "data/raw/accad_female1/Female1_B03_Walk1.bvh"
 
@@ -70,7 +70,7 @@ def test_analytic_gauss_newton_matches_finite_differences(fk):
     _, H, g = prob.residuals(v, R, with_jacobian=True)
 
     def flat(dv):
-        res = prob.residuals(v + dv, R @ rt.exp_map(dv[:, 3:6]))
+        res = prob.residuals(v + dv, R @ axis_angle_to_matrix(dv[:, 3:6]))
         return torch.cat(list(res.values()), -1)
 
     r0 = flat(torch.zeros_like(v))
@@ -83,17 +83,6 @@ def test_analytic_gauss_newton_matches_finite_differences(fk):
     gn = (J.transpose(1, 2) @ r0[..., None])[..., 0]
     assert float((H - Hn).abs().max()) < 1e-6 * float(Hn.abs().max())
     assert float((g - gn).abs().max()) < 1e-6 * float(gn.abs().max())
-
-
-def test_continuous_euler_through_gimbal_region():
-    T = 60
-    t = np.linspace(0, 1, T)
-    angles = np.stack([0.2 * np.sin(6 * t), np.radians(170) * t, 0.3 * t], -1)  # b past 90 deg
-    m = rt.euler_xyz_matrix(torch.tensor(angles)).numpy()
-    out = rt.continuous_euler_xyz(m)
-    np.testing.assert_allclose(rt.euler_xyz_matrix(torch.tensor(out)).numpy(), m, atol=1e-9)
-    assert np.abs(np.diff(out, axis=0)).max() < np.radians(10)
-    np.testing.assert_allclose(out, angles, atol=1e-6)  # the knee-like sweep comes back as is
 
 
 def test_planted_mask():

@@ -33,6 +33,7 @@ from __future__ import annotations
 import torch
 
 from polymimic import humanoid
+from polymimic.rotations import heading_rotation_inv, quat_to_tan_norm
 
 Tensor = torch.Tensor
 
@@ -86,46 +87,6 @@ def obs_layout(num_future: int) -> dict:
 
 
 # ------------------------------------------------------------------------------------------
-# small kernels
-
-# Rotation-matrix entries of a unit wxyz quaternion as quadratic forms: entry = vec(q q^T) @ C.
-# Columns of C: R00, R10, R20 (the x axis), R02, R12, R22 (the z axis).
-_QUAD = {
-    "R00": {(0, 0): 1, (1, 1): 1, (2, 2): -1, (3, 3): -1},
-    "R10": {(1, 2): 2, (0, 3): 2},
-    "R20": {(1, 3): 2, (0, 2): -2},
-    "R02": {(1, 3): 2, (0, 2): 2},
-    "R12": {(2, 3): 2, (0, 1): -2},
-    "R22": {(0, 0): 1, (1, 1): -1, (2, 2): -1, (3, 3): 1},
-}
-_C = torch.zeros(16, 6)
-for _col, _entries in enumerate(_QUAD.values()):
-    for (_i, _j), _v in _entries.items():
-        _C[4 * _i + _j, _col] = float(_v)
-
-
-def quat_tan_norm_axes(q: Tensor) -> Tensor:
-    """Rotated x and z axes of unit wxyz quaternions: (..., 4) -> (..., 2, 3).
-
-    One outer product and one small matmul, instead of ~30 elementwise kernels.
-    """
-    outer = (q[..., :, None] * q[..., None, :]).reshape(*q.shape[:-1], 16)
-    return (outer @ _C.to(q.device, q.dtype)).reshape(*q.shape[:-1], 2, 3)
-
-
-def heading_rotation_inv(root_rotmat: Tensor) -> Tensor:
-    """(N, 3, 3) yaw-only rotation taking world vectors into the heading frame of the root.
-
-    The heading is the yaw of the root x axis projected on the ground plane.
-    """
-    fx, fy = root_rotmat[:, 0, 0], root_rotmat[:, 1, 0]
-    norm = torch.sqrt(fx * fx + fy * fy).clamp_min(1e-9)
-    c, s = fx / norm, fy / norm
-    zero, one = torch.zeros_like(c), torch.ones_like(c)
-    return torch.stack([c, s, zero, -s, c, zero, zero, zero, one], dim=-1).reshape(-1, 3, 3)
-
-
-# ------------------------------------------------------------------------------------------
 # observations
 
 
@@ -163,7 +124,7 @@ def tracking_obs(
     ]
     k = 0 if tgt_body_pos is None else tgt_body_pos.shape[1]
     if k:
-        tgt_axes = quat_tan_norm_axes(tgt_body_quat)  # (N, K, 24, 2, 3)
+        tgt_axes = quat_to_tan_norm(tgt_body_quat)  # (N, K, 24, 2, 3)
         per_frame = torch.cat(
             [
                 tgt_body_pos - root_pos[:, None, None],

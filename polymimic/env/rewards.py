@@ -24,6 +24,8 @@ from dataclasses import asdict, dataclass
 
 import torch
 
+from polymimic.rotations import quat_angle_between
+
 Tensor = torch.Tensor
 
 TERMS = ("gp", "gr", "rh", "jv", "jav", "energy")
@@ -53,17 +55,6 @@ class RewardConfig:
 def mean_sq_error(a: Tensor, b: Tensor) -> Tensor:
     """Mean over bodies and xyz of the squared difference: (N, B, 3) -> (N,)."""
     return (a - b).square().mean(dim=(-2, -1))
-
-
-def quat_angle_between(q1: Tensor, q2: Tensor) -> Tensor:
-    """Angle (rad, in [0, pi]) of the rotation between unit wxyz quaternions; (...,).
-
-    From the chord |q1 - s q2| = 2 sin(angle / 4), s = sign(q1 . q2): precise for small angles.
-    """
-    dot = (q1 * q2).sum(-1, keepdim=True)
-    sign = torch.where(dot < 0, -1.0, 1.0).to(q1.dtype)
-    chord = (q1 - sign * q2).norm(dim=-1)
-    return 4.0 * torch.asin((0.5 * chord).clamp(max=1.0))
 
 
 def reward_terms(

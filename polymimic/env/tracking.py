@@ -197,7 +197,6 @@ class TrackingEnv:
         else:
             self._durations = torch.as_tensor(library.durations).to(dev, torch.float64)
         self._grid = self._grid_offsets(n, cfg.spawn_spacing).to(dev)
-        self._k = torch.arange(1, self._num_query + 1, dtype=torch.float64, device=dev) * self.dt
         self._next_ref_dof_pos = torch.zeros(n, humanoid.NUM_DOF, device=dev)
         self._all = torch.arange(n, device=dev)
         self.obs: Tensor | None = None
@@ -253,7 +252,9 @@ class TrackingEnv:
             diverged = torch.zeros(self.num_envs, dtype=torch.bool, device=self.device)
         self.times += self.dt
         self.episode_step += 1
-        ref, future, time_to = self._query(self.clip_ids, self.times)
+        ref, future, time_to = self.library.now_and_future(
+            self.clip_ids, self.times, self._num_query, self.dt
+        )
         if cfg.drive == "reference":
             self._spawn(self._all, ref.qpos, ref.qvel)
         self._stale = False  # step (or the reference drive's forward) refreshed every env
@@ -367,16 +368,6 @@ class TrackingEnv:
             return a * cfg.action_scale
         return self._next_ref_dof_pos + cfg.residual_scale * a
 
-    def _query(self, clip_ids: Tensor, times: Tensor):
-        """Reference now and at the next frames (clamped to the clip end) in one library call."""
-        dur = self._durations[clip_ids]
-        fut_t = torch.minimum(times[:, None] + self._k, dur[:, None])
-        all_t = torch.cat([times[:, None], fut_t], dim=1)
-        st = self.library.state(clip_ids[:, None].expand(all_t.shape), all_t)
-        ref = _index_state(st, 0)
-        future = _slice_state(st, 1)
-        return ref, future, (fut_t - times[:, None]).float()
-
     def _observe(self, bodies: BodyState, future, time_to: Tensor, ids: Tensor | None = None):
         """Observations of all envs, or of envs ``ids`` (``bodies``/``future`` restricted)."""
         pos, rotmat, lin, ang = bodies.pos, bodies.rotmat, bodies.lin_vel, bodies.ang_vel
@@ -413,7 +404,7 @@ class TrackingEnv:
         self.clip_ids[ids] = clips
         self.times[ids] = times
         self.episode_step[ids] = 0
-        ref, future, time_to = self._query(clips, times)
+        ref, future, time_to = self.library.now_and_future(clips, times, self._num_query, self.dt)
         self._spawn(ids, ref.qpos, ref.qvel, forward=False)
         self._stale = True
         # The simulator's kinematics of a state set from the reference equal the reference's
@@ -434,13 +425,3 @@ def _torch_threads(n: int):
         yield
     finally:
         torch.set_num_threads(old)
-
-
-def _index_state(st, k: int):
-    """MotionState [N, K] -> its frame k, [N]."""
-    return type(st)(**{f.name: getattr(st, f.name)[:, k] for f in fields(st)})
-
-
-def _slice_state(st, start: int):
-    """MotionState [N, K] -> frames start.., [N, K - start]."""
-    return type(st)(**{f.name: getattr(st, f.name)[:, start:] for f in fields(st)})

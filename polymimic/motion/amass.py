@@ -164,35 +164,14 @@ def _resample(aa: np.ndarray, trans: np.ndarray, src_fps: float, times: np.ndarr
     return q, trans
 
 
-def _wrap_near(angles: np.ndarray, ref: np.ndarray) -> np.ndarray:
-    return angles + 2 * np.pi * np.round((ref - angles) / (2 * np.pi))
-
-
-def continuous_euler(euler: np.ndarray) -> np.ndarray:
-    """Make x-y-z hinge triples (T, J, 3) continuous in time, rotation unchanged.
-
-    Every rotation has two x-y-z decompositions, (a, b, c) and (a + pi, pi - b, c + pi), and
-    each angle is only defined modulo 2 pi. The principal one (|b| <= pi/2) jumps when the
-    middle hinge passes 90 deg, so per frame we take whichever decomposition, shifted by
-    multiples of 2 pi, lies nearest the previous frame. Frame 0 keeps the principal angles.
-    """
-    out = np.array(euler, dtype=np.float64)
-    alt = np.stack([out[..., 0] + np.pi, np.pi - out[..., 1], out[..., 2] + np.pi], -1)
-    for t in range(1, len(out)):
-        prev = out[t - 1]
-        a, b = _wrap_near(out[t], prev), _wrap_near(alt[t], prev)
-        use_b = ((b - prev) ** 2).sum(-1) < ((a - prev) ** 2).sum(-1)
-        out[t] = np.where(use_b[..., None], b, a)
-    return out
-
-
 def smpl_to_qpos(quats: torch.Tensor, trans: np.ndarray) -> np.ndarray:
     """SMPL local joint quaternions (T, 24, 4) wxyz, SMPL order + AMASS trans -> qpos (T, 76)."""
     P = torch.from_numpy(P_SMPL_TO_MJ)
     m = rot.quat_to_matrix(quats.to(torch.float64))
     root = m[:, 0] @ P.T  # G_mj = G_smpl P^T
     local = P @ m[:, 1:] @ P.T  # L_mj = P L_smpl P^T
-    hinges = continuous_euler(rot.matrix_to_euler_xyz(local).numpy()[:, _MJ_HINGE_FROM_SMPL])
+    euler = rot.matrix_to_euler_xyz(local).numpy()[:, _MJ_HINGE_FROM_SMPL]
+    hinges = rot.continuous_euler_xyz(euler)
     qpos = np.zeros((len(trans), humanoid.NQ))
     qpos[:, :3] = trans + PELVIS_TEMPLATE
     qpos[:, 3:7] = rot.matrix_to_quat(root).numpy()
@@ -207,7 +186,7 @@ def qpos_to_smpl(qpos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     qp = torch.from_numpy(qpos)
     root = rot.quat_to_matrix(qp[:, 3:7]) @ P  # G_smpl = G_mj P
     hinges = qp[:, 7:].reshape(len(qpos), 23, 3)
-    local = P.T @ rot.quat_to_matrix(rot.quat_from_euler_xyz(hinges)) @ P
+    local = P.T @ rot.euler_xyz_to_matrix(hinges) @ P
     aa = torch.zeros(len(qpos), 24, 3, dtype=torch.float64)
     aa[:, 0] = rot.quat_to_axis_angle(rot.matrix_to_quat(root))
     aa[:, 1:] = rot.quat_to_axis_angle(rot.matrix_to_quat(local))[:, _SMPL_FROM_MJ_HINGE]

@@ -25,8 +25,10 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from polymimic.errors import UserError
+from polymimic.rotations import axis_rotation, matrix_to_quat, quat_slerp, quat_to_matrix
 
 # v_mj = P @ v_file for the (x left, y up, z forward) file frame.
 FILE_TO_MJ = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
@@ -288,19 +290,6 @@ def read_bvh(path: str | Path) -> BvhFile:
 # Channels -> local transforms in MuJoCo frame
 
 
-def axis_rotation(axis: int, angle_rad: np.ndarray) -> np.ndarray:
-    """(..., 3, 3) rotation about a coordinate axis (0=x, 1=y, 2=z)."""
-    c, s = np.cos(angle_rad), np.sin(angle_rad)
-    m = np.zeros((*np.shape(angle_rad), 3, 3))
-    i, j = [(1, 2), (2, 0), (0, 1)][axis]
-    m[..., axis, axis] = 1.0
-    m[..., i, i] = c
-    m[..., j, j] = c
-    m[..., i, j] = -s
-    m[..., j, i] = s
-    return m
-
-
 def to_motion(bvh: BvhFile, unit_scale: float = CM) -> BvhMotion:
     """Local rotations/translations per frame, converted to MuJoCo z-up metres."""
     skel = bvh.skeleton
@@ -338,40 +327,6 @@ def to_motion(bvh: BvhFile, unit_scale: float = CM) -> BvhMotion:
 
 # --------------------------------------------------------------------------------------------
 # Crop and resample
-
-
-def matrix_to_quat_np(m: np.ndarray) -> np.ndarray:
-    """(..., 3, 3) -> (..., 4) wxyz, w >= 0."""
-    from scipy.spatial.transform import Rotation
-
-    shape = m.shape[:-2]
-    q = Rotation.from_matrix(m.reshape(-1, 3, 3)).as_quat()  # xyzw
-    q = np.concatenate([q[:, 3:], q[:, :3]], axis=1)
-    q *= np.where(q[:, :1] < 0, -1.0, 1.0)
-    return q.reshape(*shape, 4)
-
-
-def quat_to_matrix_np(q: np.ndarray) -> np.ndarray:
-    from scipy.spatial.transform import Rotation
-
-    shape = q.shape[:-1]
-    flat = q.reshape(-1, 4)
-    return Rotation.from_quat(flat[:, [1, 2, 3, 0]]).as_matrix().reshape(*shape, 3, 3)
-
-
-def slerp_np(q0: np.ndarray, q1: np.ndarray, t: np.ndarray) -> np.ndarray:
-    """Shortest-path slerp of (..., 4) quaternions; t broadcasts against (..., 1)."""
-    dot = np.sum(q0 * q1, axis=-1, keepdims=True)
-    q1 = np.where(dot < 0, -q1, q1)
-    dot = np.clip(np.abs(dot), 0.0, 1.0)
-    theta = np.arccos(dot)
-    sin_t = np.sin(theta)
-    small = sin_t < 1e-6
-    safe = np.where(small, 1.0, sin_t)
-    w0 = np.where(small, 1 - t, np.sin((1 - t) * theta) / safe)
-    w1 = np.where(small, t, np.sin(t * theta) / safe)
-    q = w0 * q0 + w1 * q1
-    return q / np.linalg.norm(q, axis=-1, keepdims=True)
 
 
 def crop_resample(
@@ -414,12 +369,11 @@ def crop_resample(
         x = np.clip(times * src_fps, 0.0, motion.num_frames - 1)
         lo = np.minimum(np.floor(x).astype(np.int64), motion.num_frames - 2)
         w = (x - lo)[:, None, None]
-        q = matrix_to_quat_np(motion.local_rot)
-        qi = slerp_np(q[lo], q[lo + 1], w)
+        q = matrix_to_quat(torch.from_numpy(motion.local_rot))
+        qi = quat_slerp(q[lo], q[lo + 1], torch.from_numpy(w))
         pos = (1 - w) * motion.local_pos[lo] + w * motion.local_pos[lo + 1]
-        out = replace(
-            motion, local_rot=quat_to_matrix_np(qi), local_pos=pos, fps=float(fps), start_s=t0
-        )
+        local_rot = quat_to_matrix(qi).numpy()
+        out = replace(motion, local_rot=local_rot, local_pos=pos, fps=float(fps), start_s=t0)
     if out.num_frames < 2:
         raise UserError(f"{where}: the crop [{t0}, {t1}] s leaves fewer than 2 frames")
     return out

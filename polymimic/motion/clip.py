@@ -27,6 +27,7 @@ import numpy as np
 
 from polymimic import humanoid
 from polymimic.errors import UserError
+from polymimic.rotations import continuous_quats
 from polymimic.utils import atomic_write
 
 FORMAT_VERSION = 1
@@ -149,16 +150,6 @@ def load_clip(path: str | Path) -> Clip:
 
 # --------------------------------------------------------------------------------------------
 # Building a clip from qpos
-
-
-def continuous_quats(q: np.ndarray) -> np.ndarray:
-    """Flip signs along time so consecutive quaternions lie in the same hemisphere."""
-    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
-    out = q.copy()
-    for t in range(1, len(q)):
-        if np.dot(out[t - 1], out[t]) < 0:
-            out[t] = -out[t]
-    return out
 
 
 def finite_difference_qvel(model: mujoco.MjModel, qpos: np.ndarray, fps: float) -> np.ndarray:

@@ -5,7 +5,7 @@ Frames of every clip are concatenated along one axis; ``starts[c]`` is the first
 ``[0, duration]`` and blends the two neighbouring frames: lerp for positions, velocities and
 hinge angles, shortest-path slerp for quaternions (the root quaternion inside ``qpos`` too).
 Foot contacts come from the nearest frame. Everything is batched; there is no Python loop over
-queries.
+queries. :meth:`MotionLibrary.now_and_future` is the env's query: now and K control steps ahead.
 """
 
 from __future__ import annotations
@@ -18,6 +18,7 @@ import numpy as np
 import torch
 
 from polymimic import humanoid
+from polymimic import rotations as rot
 from polymimic.errors import UserError
 from polymimic.motion.clip import Clip, load_clip
 
@@ -72,12 +73,9 @@ _TRAILING_DIMS = {
 }  # fmt: skip
 
 
-def _align_signs(q: np.ndarray) -> np.ndarray:
-    """Flip quaternions (T, ..., 4) along time so neighbours share a hemisphere."""
-    q = np.array(q, dtype=np.float64)
-    dots = np.sum(q[1:] * q[:-1], axis=-1)
-    flips = np.concatenate([np.zeros((1, *dots.shape[1:])), np.cumsum(dots < 0, axis=0)])
-    return np.where((flips % 2 == 1)[..., None], -q, q)
+def _frames(st: MotionState, index) -> MotionState:
+    """The same state indexed along its leading dimensions (views, as the fields are)."""
+    return MotionState(**{f.name: getattr(st, f.name)[index] for f in fields(st)})
 
 
 class MotionLibrary:
@@ -122,14 +120,12 @@ class MotionLibrary:
             vec[f, _BODY_LIN] = c.body_lin_vel.reshape(n, -1)
             vec[f, _BODY_ANG] = c.body_ang_vel.reshape(n, -1)
             q = np.concatenate([c.qpos[:, None, 3:7], c.body_quat], axis=1)
-            q = q / np.linalg.norm(q, axis=-1, keepdims=True)
-            quat[f] = _align_signs(q)  # so slerp between neighbours is the shortest path
+            quat[f] = rot.continuous_quats(q)  # so slerp between neighbours is the shortest path
             contacts[f] = c.foot_contacts
-        # Per frame pair (f, f + 1) and quaternion: the slerp angle theta / pi, so a query only
-        # evaluates sin((1 - w) theta) / sin(theta) = (1 - w) sinc((1 - w) phi) / sinc(phi).
-        dots = np.clip(np.sum(quat[:-1] * quat[1:], axis=-1), -1.0, 1.0)
+        # Per frame pair (f, f + 1) and quaternion: the slerp arc phi = theta / pi and
+        # 1 / sinc(phi), so a query evaluates only two sinc per quaternion (rot.slerp_weights).
         phi = np.zeros((self.total_frames, _NQUAT))
-        phi[:-1] = np.arccos(dots) / np.pi
+        phi[:-1] = rot.slerp_phi(quat[:-1], quat[1:])
         phi[starts + lengths - 1] = 0.0  # never blended across clips
         self._phi = torch.as_tensor(phi, dtype=dtype, device=self.device)
         self._inv_sinc = torch.as_tensor(1.0 / np.sinc(phi), dtype=dtype, device=self.device)
@@ -192,9 +188,7 @@ class MotionLibrary:
         f1 = f0 + 1
         vec = self._vec[f0].lerp_(self._vec[f1], w[:, None])
         # slerp; neighbours were sign-aligned at load, so this is the shortest path
-        phi, k, w = self._phi[f0], self._inv_sinc[f0], w[:, None]
-        w1 = torch.sinc(w * phi).mul_(k).mul_(w)
-        w0 = torch.sinc((1 - w) * phi).mul_(k).mul_(1 - w)
+        w0, w1 = rot.slerp_weights(self._phi[f0], self._inv_sinc[f0], w[:, None])
         quat = self._quat[f0].mul_(w0[..., None]).addcmul_(self._quat[f1], w1[..., None])
         vec[:, 3:7] = quat[:, 0]
         qpos, qvel = vec[:, _QPOS], vec[:, _QVEL]
@@ -214,17 +208,28 @@ class MotionLibrary:
         )
         return out.reshape(*shape)
 
-    def future_states(
-        self, clip_ids: Tensor, times: Tensor, num_steps: int, dt: float
-    ) -> MotionState:
-        """States at ``times + k * dt`` for k = 1..num_steps, leading shape [N, num_steps]."""
-        if num_steps < 1:
-            raise ValueError(f"num_steps must be >= 1, got {num_steps}")
+    def now_and_future(
+        self, clip_ids: Tensor, times: Tensor, num_future: int, dt: float
+    ) -> tuple[MotionState, MotionState, Tensor]:
+        """Reference states of clips ``clip_ids`` (N,) now and ``num_future`` control steps ahead.
+
+        One batched :meth:`state` query at ``times`` (N,) s and at ``times + k * dt``,
+        k = 1..num_future, each future time clamped to its clip's end. Returns ``(now, future,
+        time_to)``: ``now`` [N], ``future`` [N, num_future], and ``time_to`` (N, num_future)
+        float32, the seconds from now to each future frame (k * dt, less near the clip end).
+        """
+        if num_future < 1:
+            raise ValueError(f"num_future must be >= 1, got {num_future}")
         ids = torch.as_tensor(clip_ids, device=self.device).long()
         t = torch.as_tensor(times, device=self.device, dtype=torch.float64)
-        k = torch.arange(1, num_steps + 1, device=self.device, dtype=torch.float64)
-        future = t[..., None] + float(dt) * k
-        return self.state(ids[..., None].expand(future.shape), future)
+        k = torch.arange(1, num_future + 1, dtype=torch.float64, device=self.device)
+        ahead = k * float(dt)
+        future_t = torch.minimum(t[:, None] + ahead, self._dur64[ids][:, None])
+        all_t = torch.cat([t[:, None], future_t], dim=1)
+        st = self.state(ids[:, None].expand(all_t.shape), all_t)
+        now = _frames(st, (slice(None), 0))
+        future = _frames(st, (slice(None), slice(1, None)))
+        return now, future, (future_t - t[:, None]).float()
 
     def sample(
         self, n: int, generator: torch.Generator | None = None, start_prob: float = 0.0

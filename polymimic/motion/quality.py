@@ -30,6 +30,7 @@ import numpy as np
 from polymimic import humanoid
 from polymimic.errors import UserError
 from polymimic.motion.clip import Clip, forward_kinematics, load_clip
+from polymimic.rotations import quat_angle_between
 
 GOALS = {
     "penetration_cm": 1.0,  # at most
@@ -58,21 +59,14 @@ def horizontal_speed(points: np.ndarray, fps: float) -> np.ndarray:
     return np.linalg.norm(vel, axis=-1)
 
 
-def _quat_step_deg(q: np.ndarray) -> np.ndarray:
-    """Rotation angle between consecutive unit quaternions (T, 4) -> (T-1,) degrees."""
-    dot = np.abs(np.sum(q[1:] * q[:-1], axis=-1)) / (
-        np.linalg.norm(q[1:], axis=-1) * np.linalg.norm(q[:-1], axis=-1)
-    )
-    return np.degrees(2 * np.arccos(np.clip(dot, 0.0, 1.0)))
-
-
 def max_jump(qpos: np.ndarray) -> tuple[float, str, int]:
     """Largest consecutive-frame change (deg) over hinge angles and root rotation.
 
     Returns (degrees, what: a hinge name or "root", frame index t of the step t -> t+1).
     """
     hinge = np.degrees(np.abs(np.diff(qpos[:, 7:], axis=0)))
-    root = _quat_step_deg(qpos[:, 3:7])
+    q = qpos[:, 3:7] / np.linalg.norm(qpos[:, 3:7], axis=-1, keepdims=True)
+    root = np.degrees(quat_angle_between(q[1:], q[:-1]))
     if len(root) == 0:
         return 0.0, "-", 0
     t_h, j_h = np.unravel_index(np.argmax(hinge), hinge.shape)

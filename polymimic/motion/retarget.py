@@ -45,7 +45,14 @@ import torch
 
 from polymimic import humanoid
 from polymimic.errors import UserError
-from polymimic.rotations import matrix_to_quat
+from polymimic.rotations import (
+    axis_angle_to_matrix,
+    continuous_euler_xyz,
+    euler_xyz_to_matrix,
+    matrix_to_euler_xyz,
+    matrix_to_quat,
+    skew,
+)
 
 METHOD = (
     "polymimic retarget v1: levelled, scaled source; rotation copy; batched Levenberg-Marquardt "
@@ -160,21 +167,6 @@ class RetargetResult:
 # Differentiable FK of our humanoid
 
 
-def euler_xyz_matrix(angles: torch.Tensor) -> torch.Tensor:
-    """(..., 3) hinge angles -> (..., 3, 3) = Rx(a) Ry(b) Rz(c)."""
-    ca, cb, cc = torch.cos(angles).unbind(-1)
-    sa, sb, sc = torch.sin(angles).unbind(-1)
-    m = torch.stack(
-        [
-            cb * cc, -cb * sc, sb,
-            sa * sb * cc + ca * sc, -sa * sb * sc + ca * cc, -sa * cb,
-            -ca * sb * cc + sa * sc, ca * sb * sc + sa * cc, ca * cb,
-        ],
-        dim=-1,
-    )  # fmt: skip
-    return m.reshape(*angles.shape[:-1], 3, 3)
-
-
 class TorchFK:
     """Forward kinematics of the humanoid in torch; agrees with ``mj_kinematics``.
 
@@ -213,7 +205,7 @@ class TorchFK:
 
     def __call__(self, root_pos, root_rot, hinge):
         T = hinge.shape[0]
-        local = euler_xyz_matrix(hinge.reshape(T, humanoid.NUM_BODIES - 1, 3))
+        local = euler_xyz_to_matrix(hinge.reshape(T, humanoid.NUM_BODIES - 1, 3))
         pos = [root_pos]
         rot = [root_rot]
         for b in range(1, humanoid.NUM_BODIES):
@@ -347,8 +339,7 @@ def level_rotation(gx: float, gy: float) -> np.ndarray:
     s = np.linalg.norm(axis)
     if s < 1e-12:
         return np.eye(3)
-    k = axis / s
-    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    K = skew(axis / s)
     c = n[2]
     return np.eye(3) + s * K + (1 - c) * K @ K
 
@@ -396,38 +387,6 @@ def scale_source(motion, fk: TorchFK | None = None) -> ScaledSource:
 # Rotation copy -> hinge angles
 
 
-def _euler_candidates(m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    b = np.arcsin(np.clip(m[..., 0, 2], -1.0, 1.0))
-    a = np.arctan2(-m[..., 1, 2], m[..., 2, 2])
-    c = np.arctan2(-m[..., 0, 1], m[..., 0, 0])
-    one = np.stack([a, b, c], -1)
-    two = np.stack([a + np.pi, np.pi - b, c + np.pi], -1)
-    wrap = lambda x: (x + np.pi) % (2 * np.pi) - np.pi  # noqa: E731
-    return wrap(one), wrap(two)
-
-
-def continuous_euler_xyz(m: np.ndarray) -> np.ndarray:
-    """(T, 3, 3) local rotations -> (T, 3) intrinsic x-y-z angles, continuous over time.
-
-    Each frame has two Euler solutions; the one nearest the previous frame is taken and the
-    tracks are unwrapped, then each track is shifted by whole turns to centre it in [-pi, pi].
-    """
-    one, two = _euler_candidates(m)
-    T = len(m)
-    out = np.zeros((T, 3))
-    out[0] = one[0] if np.abs(one[0]).sum() <= np.abs(two[0]).sum() else two[0]
-    for t in range(1, T):
-        best, best_d = None, np.inf
-        for cand in (one[t], two[t]):
-            c = out[t - 1] + (cand - out[t - 1] + np.pi) % (2 * np.pi) - np.pi
-            d = np.abs(c - out[t - 1]).sum()
-            if d < best_d:
-                best, best_d = c, d
-        out[t] = best
-    shift = np.round(out.mean(axis=0) / (2 * np.pi)) * 2 * np.pi
-    return out - shift
-
-
 def rotation_copy(src_rot: np.ndarray, names: list[str]) -> tuple[np.ndarray, np.ndarray]:
     """Root rotation (T,3,3) and hinge angles (T,69) copying the source's world rotations."""
     glob = _copied_rotations(src_rot, names)
@@ -435,7 +394,7 @@ def rotation_copy(src_rot: np.ndarray, names: list[str]) -> tuple[np.ndarray, np
     for b in range(1, humanoid.NUM_BODIES):
         p = humanoid.PARENTS[b]
         local = np.swapaxes(glob[:, p], -1, -2) @ glob[:, b]
-        hinge[:, 3 * (b - 1) : 3 * b] = continuous_euler_xyz(local)
+        hinge[:, 3 * (b - 1) : 3 * b] = continuous_euler_xyz(matrix_to_euler_xyz(local))
     return glob[:, 0], hinge
 
 
@@ -475,24 +434,6 @@ def contact_pins(scaled: ScaledSource) -> tuple[np.ndarray, np.ndarray]:
                 pin[b, k] = centre + xy[b] - xy[b - 1]
                 mask[b, k] = 1.0
     return pin, mask
-
-
-def _skew(u: torch.Tensor) -> torch.Tensor:
-    x, y, z = u.unbind(-1)
-    o = torch.zeros_like(x)
-    return torch.stack([o, -z, y, z, o, -x, -y, x, o], -1).reshape(*u.shape[:-1], 3, 3)
-
-
-def exp_map(w: torch.Tensor) -> torch.Tensor:
-    """Rotation vectors (..., 3) -> matrices (..., 3, 3); smooth at 0."""
-    th2 = (w * w).sum(-1, keepdim=True)[..., None]
-    small = th2 < 1e-8
-    th = torch.sqrt(torch.where(small, torch.ones_like(th2), th2))
-    a = torch.where(small, 1 - th2 / 6, torch.sin(th) / th)
-    b = torch.where(small, 0.5 - th2 / 24, (1 - torch.cos(th)) / torch.where(small, 1.0, th2))
-    K = _skew(w)
-    eye = torch.eye(3, dtype=w.dtype).expand_as(K)
-    return eye + a * K + b * (K @ K)
 
 
 NV_FIT = 6 + humanoid.NUM_DOF  # per-frame unknowns: root position, root rotation step, hinges
@@ -750,7 +691,7 @@ def _fit(scaled, root_rot0, hinge0, glob_rot, fk, w: FitWeights) -> tuple[np.nda
 
             dv = _pcg(apply_A, -g, precond)
             new_v = v + dv
-            new_rot = root_rot @ exp_map(dv[:, 3:6])
+            new_rot = root_rot @ axis_angle_to_matrix(dv[:, 3:6])
             new_cost = sum(prob.cost_terms(new_v, new_rot).values())
             # gain ratio against the (undamped) quadratic model (Nielsen's damping update)
             predicted = -float((g * dv).sum() + 0.5 * (dv * (apply_A(dv) - damp * dv)).sum())

@@ -61,6 +61,7 @@ import numpy as np  # noqa: E402
 from polymimic import humanoid  # noqa: E402
 from polymimic.errors import UserError  # noqa: E402
 from polymimic.motion.clip import Clip, clip_from_qpos  # noqa: E402
+from polymimic.rotations import heading_angle  # noqa: E402
 from polymimic.utils import atomic_write  # noqa: E402
 
 NQ = humanoid.NQ  # 76
@@ -238,11 +239,6 @@ def _smooth(x: np.ndarray, fps: float, tau: float) -> np.ndarray:
     return y[pad:-pad]
 
 
-def _yaw(quat_wxyz: np.ndarray) -> float:
-    w, x, y, z = quat_wxyz
-    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
-
-
 def camera_path(qpos: np.ndarray, fps: float, azimuth: float | None = None):
     """(N, 3) smoothed look-at points and the azimuth [deg] for a (N, >=7) qpos sequence."""
     root = np.asarray(qpos)[:, :3]
@@ -253,7 +249,7 @@ def camera_path(qpos: np.ndarray, fps: float, azimuth: float | None = None):
         if np.linalg.norm(travel) > 0.5:
             heading = math.atan2(travel[1], travel[0])
         else:
-            heading = _yaw(np.asarray(qpos)[0, 3:7])
+            heading = float(heading_angle(np.asarray(qpos)[0, 3:7]))
         # MuJoCo's camera looks along azimuth; +90 deg puts it on the character's right.
         azimuth = math.degrees(heading) + 90.0
     return lookat, float(azimuth)
