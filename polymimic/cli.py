@@ -51,10 +51,11 @@ def _cmd_motions_list(args) -> None:
 
 
 def _cmd_motions_import(args) -> None:
+    from polymimic.dataset import import_dir
     from polymimic.motion.importer import import_paths, import_shipped
 
     if not args.sources:
-        written = import_shipped(out_dir=Path(args.out) if args.out else None)
+        written = import_shipped(out_dir=Path(args.out) if args.out else import_dir())
     else:
         if not args.out:
             raise UserError("--out DIR is required when importing your own files")
@@ -117,7 +118,10 @@ def build_parser() -> argparse.ArgumentParser:
     ml.set_defaults(func=_cmd_motions_list)
     mi = msub.add_parser("import", help="import BVH / AMASS npz files (default: the shipped set)")
     mi.add_argument("sources", nargs="*", help="files or folders (.bvh, .npz)")
-    mi.add_argument("--out", help="output folder (default for the shipped set: data/clips)")
+    mi.add_argument(
+        "--out",
+        help="output folder (default for the spec's clips: $POLYMIMIC_DATA/clips, else ./clips)",
+    )
     mi.add_argument("--fps", type=float, default=30.0, help="output frame rate")
     mi.set_defaults(func=_cmd_motions_import)
     me = msub.add_parser("export", help="write a clip as an AMASS-style npz")

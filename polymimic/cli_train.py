@@ -2,29 +2,20 @@
 
 from __future__ import annotations
 
+import argparse
 import json
 from pathlib import Path
 
+from polymimic.dataset import SHIPPED_EXPERTS, demo_policy, released_models, resolve_checkpoint
 from polymimic.errors import UserError
 
-_ROOT = Path(__file__).resolve().parent.parent
-_TABLE1 = _ROOT / "results" / "table1.csv"
 
-
-def best_unified_policy(table: Path = _TABLE1) -> tuple[str, Path]:
-    """The committed Table 1's best unified policy (stages 2-3 and the baseline): the highest
-    success rate, then the lowest gt_err. Returns (experiment, checkpoint path)."""
-    import csv
-
-    if not table.is_file():
-        raise UserError(f"{table}: no Table 1 here (make one: `polymimic pipeline`)")
-    with open(table, newline="") as f:
-        rows = [r for r in csv.DictReader(f) if not r["experiment"].startswith("Stage 1")]
-    if not rows:
-        raise UserError(f"{table}: holds no unified policy")
-    best = max(rows, key=lambda r: (float(r["success"]), -float(r["gt_err"])))
-    path = Path(best["checkpoint"])
-    return best["experiment"], path if path.is_absolute() else _ROOT / path
+def checkpoint_arg(text: str) -> Path:
+    """argparse type of --checkpoint: a path or a released model's name (`polymimic models`)."""
+    try:
+        return resolve_checkpoint(text)
+    except UserError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
 
 
 def _check_clips(names) -> list[str]:
@@ -57,7 +48,7 @@ def _cmd_eval(args) -> None:
 
     clips = _check_clips(args.clips) if args.clips else None
     results = evaluate_checkpoint(args.checkpoint, clips=clips, backend=args.backend)
-    out = Path(args.out) if args.out else Path(args.checkpoint).with_suffix(".eval")
+    out = Path(args.out) if args.out else Path(f"{Path(args.checkpoint).stem}.eval")  # in cwd
     from polymimic.eval.evaluate import write_results
 
     paths = write_results(results, out)
@@ -174,7 +165,7 @@ def _cmd_demo(args) -> None:
     if args.checkpoint:
         ckpt = Path(args.checkpoint)
     else:
-        name, ckpt = best_unified_policy()
+        name, ckpt = demo_policy()
         print(f"Table 1's best unified policy: {name} ({ckpt})")
     if not ckpt.is_file():
         raise UserError(f"{ckpt}: no unified policy there (train one: `polymimic pipeline`)")
@@ -193,6 +184,20 @@ def _cmd_demo(args) -> None:
             height=args.height,
         )
         print(f"wrote {info['path']} ({info['frames']} frames, gt_err {info['gt_err_mean']:.3f} m)")
+
+
+def _cmd_models(args) -> None:
+    models = released_models()
+    demo = demo_policy()[1]
+    if args.json:
+        rows = [{"name": m.name, "kind": m.kind, "path": str(m.path)} for m in models.values()]
+        print(json.dumps(rows, indent=2))
+        return
+    width = max(len(name) for name in models)
+    print(f"{'name':<{width}}  {'kind':<7}  path")
+    for m in models.values():
+        note = "  (the demo's)" if m.path == demo else ""
+        print(f"{m.name:<{width}}  {m.kind:<7}  {m.path}{note}")
 
 
 def _cmd_plot(args) -> None:
@@ -227,7 +232,9 @@ def add_commands(sub) -> None:
     ):
         tu = tsub.add_parser(kind, help=help_)
         if kind == "finetune":
-            tu.add_argument("--init", required=True, help="student checkpoint (stage 2)")
+            tu.add_argument(
+                "--init", required=True, type=checkpoint_arg, help="student checkpoint (stage 2)"
+            )
         tu.add_argument("--clips", nargs="*", help="default: the paper's six clips")
         tu.add_argument("--preset", default="cpu")
         tu.add_argument("--run")
@@ -238,7 +245,9 @@ def add_commands(sub) -> None:
     td = tsub.add_parser("distill", help="stage 2: BC warm-up then DAgger into one student")
     td.add_argument("--clips", nargs="*", help="default: the paper's six clips")
     td.add_argument("--expert", action="append", default=[], metavar="CLIP=CHECKPOINT")
-    td.add_argument("--experts-dir", default="models/experts")
+    td.add_argument(
+        "--experts-dir", default=str(SHIPPED_EXPERTS), help="default: the shipped experts"
+    )
     td.add_argument("--dagger-ratio", type=float, help="share of student-driven envs, in [0, 1]")
     td.add_argument("--preset", default="cpu", help="cpu | paper | smoke")
     td.add_argument("--run")
@@ -250,9 +259,11 @@ def add_commands(sub) -> None:
     pl.add_argument("--preset", default="cpu", help="cpu | paper | smoke")
     pl.add_argument("--seeds", type=int, default=1)
     pl.add_argument("--dagger-ratios", help="comma-separated, e.g. 0,0.25,0.5,0.75,1")
-    pl.add_argument("--out", default="results")
+    pl.add_argument("--out", default="results", help="Table 1's folder (default: ./results)")
     pl.add_argument("--runs", default="runs/pipeline")
-    pl.add_argument("--experts-dir", default="models/experts")
+    pl.add_argument(
+        "--experts-dir", default=str(SHIPPED_EXPERTS), help="default: the shipped experts"
+    )
     pl.add_argument(
         "--jobs",
         type=int,
@@ -263,9 +274,14 @@ def add_commands(sub) -> None:
     pl.set_defaults(func=_cmd_pipeline)
 
     e = sub.add_parser("eval", help="evaluate a checkpoint: per-clip gt_err and success")
-    e.add_argument("--checkpoint", required=True)
+    e.add_argument(
+        "--checkpoint",
+        required=True,
+        type=checkpoint_arg,
+        help="a checkpoint file or a released model's name (`polymimic models`)",
+    )
     e.add_argument("--clips", nargs="*", help="clip names (default: the checkpoint's clips)")
-    e.add_argument("--out", help="output prefix for .json/.csv (default: beside the checkpoint)")
+    e.add_argument("--out", help="output prefix for .json/.csv (default: ./<checkpoint name>.eval)")
     e.add_argument("--json", action="store_true")
     e.add_argument(
         "--backend",
@@ -275,12 +291,20 @@ def add_commands(sub) -> None:
     e.set_defaults(func=_cmd_eval)
 
     d = sub.add_parser("demo", help="evaluate the committed unified policy and render each clip")
-    d.add_argument("--checkpoint", help="default: Table 1's best unified policy")
-    d.add_argument("--out", default="demo")
+    d.add_argument(
+        "--checkpoint",
+        type=checkpoint_arg,
+        help="a checkpoint file or released model (default: Table 1's best unified policy)",
+    )
+    d.add_argument("--out", default="demo", help="video folder (default: ./demo)")
     d.add_argument("--seconds", type=float, default=3.0, help="video length per clip")
     d.add_argument("--width", type=int, default=320)
     d.add_argument("--height", type=int, default=180)
     d.set_defaults(func=_cmd_demo)
+
+    ms = sub.add_parser("models", help="the released models shipped in the package")
+    ms.add_argument("--json", action="store_true")
+    ms.set_defaults(func=_cmd_models)
 
     p = sub.add_parser("plot", help="training curves of run folders as PNG")
     p.add_argument("runs", nargs="+", help="run folders (with metrics.csv)")

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from polymimic.cli_train import checkpoint_arg
 from polymimic.errors import UserError
 
 DEFAULT_HOST = "127.0.0.1"  # the viewer serves this machine only unless --host says otherwise
@@ -69,7 +70,7 @@ def add_commands(sub) -> None:
     r = sub.add_parser(
         "render", help="render a policy rollout with its reference ghost to mp4 (headless)"
     )
-    r.add_argument("--checkpoint", required=True)
+    r.add_argument("--checkpoint", required=True, type=checkpoint_arg)
     r.add_argument("--clip", help="clip name or .npz path (default: the checkpoint's first clip)")
     r.add_argument("--out", help="output .mp4 (default: <clip>.mp4)")
     r.add_argument("--seconds", type=float, help="only the first seconds of the clip")
@@ -79,7 +80,9 @@ def add_commands(sub) -> None:
     r.set_defaults(func=_cmd_render)
 
     v = sub.add_parser("view", help="web viewer: play, pause and scrub clips and rollouts")
-    v.add_argument("--checkpoint", help="also show this policy's rollouts and gt_err")
+    v.add_argument(
+        "--checkpoint", type=checkpoint_arg, help="also show this policy's rollouts and gt_err"
+    )
     v.add_argument(
         "--clip",
         nargs="*",
@@ -98,8 +101,8 @@ def add_commands(sub) -> None:
     e = sub.add_parser("export", help="export a policy for use outside polymimic")
     esub = e.add_subparsers(dest="export_command", required=True)
     eo = esub.add_parser("onnx", help="actor + observation normaliser as one ONNX file + JSON")
-    eo.add_argument("--checkpoint", required=True)
-    eo.add_argument("--out", help="output folder (default: the checkpoint's folder)")
+    eo.add_argument("--checkpoint", required=True, type=checkpoint_arg)
+    eo.add_argument("--out", default=".", help="output folder (default: the current directory)")
     eo.add_argument(
         "--check",
         action="store_true",

@@ -1,4 +1,10 @@
-"""The shipped dataset: the spec file naming every clip, and where clip files live."""
+"""What ships inside the package, and where commands find it: the dataset (the spec file naming
+every clip, the clip files, the raw sources) and the released models.
+
+Everything lives under the installed package (``polymimic/data/``, ``polymimic/models/``), so a
+non-editable install finds it from any working directory. ``$POLYMIMIC_DATA`` names a data folder
+of your own (a ``dataset.toml`` and its ``clips/``) that replaces the shipped one.
+"""
 
 from __future__ import annotations
 
@@ -15,11 +21,18 @@ except ModuleNotFoundError:  # Python 3.10
 
 PAPER_CLIPS = ("walk", "skip_to_stand", "crouch", "crouch_to_lie", "swing", "crawl")
 
+_PACKAGE = Path(__file__).resolve().parent
+SHIPPED_DATA = _PACKAGE / "data"
+_MODELS = _PACKAGE / "models"
+SHIPPED_EXPERTS = _MODELS / "experts"  # experts/<clip>.pt: the stage-1 expert of <clip>
+_UNIFIED = _MODELS / "unified"  # unified/<name>.pt: Table 1's unified policies
+_RELEASED_INDEX = _MODELS / "released.toml"
+
 
 def data_dir() -> Path:
-    """The data folder: $POLYMIMIC_DATA, else the repository's data/ beside the package."""
+    """The data folder: $POLYMIMIC_DATA, else the one shipped in the package."""
     env = os.environ.get("POLYMIMIC_DATA")
-    return Path(env) if env else Path(__file__).resolve().parent.parent / "data"
+    return Path(env) if env else SHIPPED_DATA
 
 
 def spec_path() -> Path:
@@ -28,6 +41,12 @@ def spec_path() -> Path:
 
 def clips_dir() -> Path:
     return data_dir() / "clips"
+
+
+def import_dir() -> Path:
+    """Where `motions import` writes the spec's clips unless told: $POLYMIMIC_DATA/clips (your
+    data folder), else ./clips; never into the installed package, which need not be writable."""
+    return clips_dir() if os.environ.get("POLYMIMIC_DATA") else Path("clips")
 
 
 @dataclass(frozen=True)
@@ -85,6 +104,46 @@ def resolve_clip(name_or_path: str) -> Path:
     path = clips_dir() / f"{name_or_path}.npz"
     if not path.exists():
         raise UserError(
-            f"{path}: clip '{name_or_path}' is not imported yet; run `polymimic motions import`"
+            f"{path}: clip '{name_or_path}' is not imported yet; run "
+            f"`polymimic motions import --out {path.parent}`"
         )
     return path
+
+
+@dataclass(frozen=True)
+class ReleasedModel:
+    name: str  # what `--checkpoint NAME` takes
+    kind: str  # "expert" or "unified"
+    path: Path
+
+
+def released_models() -> dict[str, ReleasedModel]:
+    """The checkpoints shipped in the package by name: each expert by its clip, then each
+    unified policy by its file's stem."""
+    models = {}
+    for kind, folder in (("expert", SHIPPED_EXPERTS), ("unified", _UNIFIED)):
+        for path in sorted(folder.glob("*.pt")):
+            models[path.stem] = ReleasedModel(path.stem, kind, path)
+    return models
+
+
+def resolve_checkpoint(name_or_path: str | Path) -> Path:
+    """A checkpoint path, or the name of a released model, -> the checkpoint's path. A path
+    (an existing file, or a name ending in .pt) wins over a model of the same name."""
+    p = Path(name_or_path)
+    if p.suffix == ".pt" or p.exists():
+        return p  # the checkpoint loader reports a missing or unreadable file
+    models = released_models()
+    if str(name_or_path) not in models:
+        raise UserError(
+            f"'{name_or_path}' is neither a checkpoint file nor a released model "
+            f"(released: {', '.join(models)}; `polymimic models` lists them with their paths)"
+        )
+    return models[str(name_or_path)].path
+
+
+def demo_policy() -> tuple[str, Path]:
+    """The unified policy `polymimic demo` runs, as named by the released-models index:
+    (its Table 1 experiment, its checkpoint path)."""
+    demo = tomllib.loads(_RELEASED_INDEX.read_text())["demo"]
+    return demo["experiment"], released_models()[demo["model"]].path

@@ -1,15 +1,14 @@
 """BVH parser, forward kinematics, axis conversion, crop/resample and bad-input handling."""
 
-from pathlib import Path
-
 import numpy as np
 import pytest
 
+from polymimic.dataset import SHIPPED_DATA
 from polymimic.errors import UserError
 from polymimic.motion.bvh import crop_resample, parse_bvh_text, read_bvh, to_motion
 from polymimic.motion.importer import import_paths
 
-RAW = Path(__file__).resolve().parent.parent / "data" / "raw" / "accad_female1"
+RAW = SHIPPED_DATA / "raw" / "accad_female1"
 
 # Root OFFSET is deliberately non-zero: it must be ignored. Chest uses BVH's usual
 # Z X Y channel order, Arm uses X Y Z. Values in cm and degrees.

@@ -6,9 +6,10 @@ from pathlib import Path
 
 import pytest
 
+from polymimic.dataset import SHIPPED_EXPERTS, demo_policy
 from polymimic.eval.evaluate import evaluate_checkpoint
 
-MODELS = Path(__file__).resolve().parent.parent / "models" / "experts"
+MODELS = SHIPPED_EXPERTS
 EXPERTS = sorted(p for p in MODELS.glob("*.pt") if (MODELS / p.stem / "eval.json").is_file())
 
 
@@ -27,7 +28,7 @@ def test_walk_expert_meets_the_goal():
     assert saved["success"] == 1.0 and saved["clips"]["walk"]["gt_err"] <= 0.06
 
 
-ROOT = MODELS.parent.parent
+ROOT = Path(__file__).resolve().parent.parent  # the table's paths are relative to it
 TABLE = ROOT / "results" / "table1.csv"
 TABLE_ROWS = list(csv.DictReader(open(TABLE))) if TABLE.is_file() else []
 UNIFIED_ROWS = [r for r in TABLE_ROWS if not r["experiment"].startswith("Stage 1")]
@@ -56,11 +57,12 @@ def test_committed_table1_row_reproduces_with_polymimic_eval(row):
 
 def test_demo_evaluates_the_best_unified_policy_and_renders_each_clip(tmp_path, capsys):
     from polymimic.cli import main
-    from polymimic.cli_train import best_unified_policy
 
-    name, ckpt = best_unified_policy()
+    name, ckpt = demo_policy()  # the released-models index names it
     row = next(r for r in UNIFIED_ROWS if r["experiment"] == name)
     assert all(float(r["success"]) <= float(row["success"]) for r in UNIFIED_ROWS)
+    best = max(UNIFIED_ROWS, key=lambda r: (float(r["success"]), -float(r["gt_err"])))
+    assert row is best and ROOT / row["checkpoint"] == ckpt  # Table 1's best, shipped
     args = ["demo", "--out", str(tmp_path), "--seconds", "0.2", "--width", "64", "--height", "48"]
     assert main(args) == 0
     out = capsys.readouterr().out

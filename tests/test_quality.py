@@ -1,12 +1,12 @@
 """Quality metrics against hand-computed values on synthetic clips, and the shipped-set wiring."""
 
 import shutil
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 from polymimic import humanoid
+from polymimic.dataset import SHIPPED_DATA
 from polymimic.errors import UserError
 from polymimic.motion import quality
 from polymimic.motion.clip import clip_from_qpos, forward_kinematics
@@ -14,7 +14,7 @@ from polymimic.motion.retarget import FOOT_POINTS, ScaledSource
 
 FPS = 30.0
 T = 20
-RAW = Path(__file__).resolve().parent.parent / "data" / "raw" / "accad_female1"
+RAW = SHIPPED_DATA / "raw" / "accad_female1"
 
 
 @pytest.fixture(scope="module")
@@ -126,13 +126,13 @@ def test_format_table():
     }  # fmt: skip
     bad = dict(good, name="crawl", max_jump_deg=33.3, ok=False)
     bad["goals"] = dict(good["goals"], jumps=False)
-    missing = {"name": "swing", "error": "data/clips/swing.npz: no such clip file", "ok": False}
+    missing = {"name": "swing", "error": "clips/swing.npz: no such clip file", "ok": False}
     text = quality.format_table([good, bad, missing])
     lines = text.splitlines()
     assert lines[0].startswith("clip") and set(lines[1]) <= {"-", " "}
     assert len({len(line) for line in lines[:5]}) == 1  # aligned
     assert "33.3!" in lines[3] and "!" not in lines[2]
-    assert "swing: data/clips/swing.npz: no such clip file" in text
+    assert "swing: clips/swing.npz: no such clip file" in text
 
 
 def test_check_shipped_on_a_small_dataset(tmp_path, monkeypatch):

@@ -1,19 +1,18 @@
 """ACCAD -> SMPL retargeting: torch FK vs MuJoCo, Jacobians, Euler continuity, floor, a clip."""
 
-from pathlib import Path
-
 import mujoco
 import numpy as np
 import pytest
 import torch
 
 from polymimic import humanoid
+from polymimic.dataset import SHIPPED_DATA
 from polymimic.motion import retarget as rt
 from polymimic.motion.bvh import import_bvh, load_bvh_motion
 from polymimic.motion.quality import check_clip, source_for
 from polymimic.rotations import quat_to_matrix
 
-WALK = Path(__file__).resolve().parent.parent / "data/raw/accad_female1/Female1_B03_Walk1.bvh"
+WALK = SHIPPED_DATA / "raw" / "accad_female1" / "Female1_B03_Walk1.bvh"
 
 
 @pytest.fixture(scope="module")

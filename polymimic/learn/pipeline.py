@@ -17,7 +17,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from polymimic.dataset import PAPER_CLIPS
+from polymimic.dataset import PAPER_CLIPS, SHIPPED_EXPERTS
 from polymimic.errors import UserError
 from polymimic.learn.config import config_to_dict, make_config
 from polymimic.learn.distill import DISTILL_PRESETS, DistillConfig, DistillTrainer
@@ -301,7 +301,7 @@ def run_pipeline(
     preset: str = "cpu",
     out_dir: str | Path = "results",
     runs_dir: str | Path = "runs/pipeline",
-    experts_dir: str | Path = "models/experts",
+    experts_dir: str | Path = SHIPPED_EXPERTS,
     dagger_ratios: tuple[float, ...] = PAPER_RATIOS,
     seeds: int = 1,
     show_progress: bool = True,

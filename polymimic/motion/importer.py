@@ -63,7 +63,7 @@ def import_spec(spec: ClipSpec, fps: float = 30.0) -> Clip:
 
 
 def import_shipped(out_dir: Path | None = None) -> list[Path]:
-    """Import every clip named in the dataset spec into data/clips (or out_dir)."""
+    """Import every clip named in the dataset spec into the data folder's clips/ (or out_dir)."""
     specs, attribution = load_spec()
     out_dir = Path(out_dir) if out_dir else clips_dir()
     written = []

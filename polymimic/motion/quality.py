@@ -1,6 +1,6 @@
 """Quality figures of retargeted clips, measured against their raw source.
 
-For each shipped clip (data/clips/<name>.npz) the raw BVH named in the dataset spec is read
+For each shipped clip (clips/<name>.npz) the raw BVH named in the dataset spec is read
 again with the same crop and frame rate, levelled and scaled to SMPL size exactly as the
 retargeting does (:func:`polymimic.motion.retarget.scale_source`), and compared frame by frame:
 
