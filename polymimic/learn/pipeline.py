@@ -17,7 +17,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from polymimic.configs import Config, apply_overrides, from_dict, merge, param, to_dict
-from polymimic.dataset import PAPER_CLIPS
+from polymimic.dataset import PAPER_CLIPS, SHIPPED_EXPERTS
 from polymimic.errors import UserError
 from polymimic.learn.config import DISTILL_PRESETS, TRAIN_PRESETS, DistillConfig, TrainConfig
 from polymimic.learn.distill import DistillTrainer
@@ -293,7 +293,7 @@ def run_pipeline(
     preset: str = "cpu",
     out_dir: str | Path = "results",
     runs_dir: str | Path = "runs/pipeline",
-    experts_dir: str | Path = "models/experts",
+    experts_dir: str | Path = SHIPPED_EXPERTS,
     dagger_ratios: tuple[float, ...] = PAPER_RATIOS,
     seeds: int = 1,
     show_progress: bool = True,
