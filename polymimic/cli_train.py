@@ -81,11 +81,11 @@ def _cmd_train_unified(args) -> None:
         cfg = make_config(args.preset, args.set, clips=clips)
         init = getattr(args, "init", None)
         if kind == "finetune":
-            from polymimic.eval.evaluate import load_actor
+            from polymimic.policy.loader import load_policy
 
-            _, student_cfg, _ = load_actor(init)  # validates the file first
-            cfg.policy = student_cfg.policy
-            cfg.env = student_cfg.env
+            student = load_policy(init)  # validates the file first
+            cfg.policy = student.policy_config
+            cfg.env = dict(student.data["config"].get("env") or {})  # its env overrides
             cfg.freeze_actor_normalizer = True
             for text in args.set:  # --set still wins (e.g. env.backend=warp)
                 cfg = _merge(cfg, parse_override(text), f"--set {text}")
@@ -168,7 +168,8 @@ def _cmd_demo(args) -> None:
     """Evaluate the committed unified policy on its clips and render each beside its reference."""
     import time
 
-    from polymimic.eval.evaluate import evaluate_checkpoint, format_results
+    from polymimic.eval.evaluate import evaluate_policy, format_results
+    from polymimic.policy.loader import load_policy
     from polymimic.viz.rollout import render_policy
 
     if args.checkpoint:
@@ -179,13 +180,14 @@ def _cmd_demo(args) -> None:
     if not ckpt.is_file():
         raise UserError(f"{ckpt}: no unified policy there (train one: `polymimic pipeline`)")
     t0 = time.perf_counter()
-    results = evaluate_checkpoint(ckpt)
+    policy = load_policy(ckpt)
+    results = evaluate_policy(policy)
     print(format_results(results))
     print(f"evaluated {len(results['clips'])} clips in {time.perf_counter() - t0:.1f} s")
     out = Path(args.out)
     for clip in results["clips"]:
         info = render_policy(
-            ckpt,
+            policy,
             clip,
             out / f"{clip}.mp4",
             seconds=args.seconds,

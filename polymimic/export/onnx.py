@@ -30,6 +30,7 @@ import torch
 
 from polymimic import humanoid
 from polymimic.errors import UserError
+from polymimic.policy.loader import load_policy
 from polymimic.utils import atomic_write
 
 FORMAT = "polymimic-onnx/1"
@@ -37,6 +38,8 @@ _UMASK = os.umask(0o022)
 os.umask(_UMASK)
 OPSET = 18
 TOLERANCE = 1e-5
+# the metadata's env settings and check_onnx's env: the physics the policy runs on anywhere
+BACKEND = "cpu"
 
 
 class MeanAction(torch.nn.Module):
@@ -86,7 +89,7 @@ def build_metadata(policy, onnx_name: str) -> dict:
     layout = policy.data["obs_layout"]
     obs_dim = int(layout["obs_dim"])
     act_dim = int(policy.actor.act_dim)
-    p = policy.cfg.policy
+    p = policy.policy_config
     return {
         "format": FORMAT,
         "onnx": onnx_name,
@@ -162,12 +165,10 @@ def _quiet_export(module, example, path: str) -> None:
 def export_onnx(checkpoint, out_dir: str | Path | None = None) -> dict:
     """Write ``<stem>.onnx`` and ``<stem>.onnx.json`` for a checkpoint into ``out_dir``.
 
-    checkpoint: a path or a loaded :class:`polymimic.viz.rollout.Policy`; out_dir defaults to
-    the checkpoint's folder. Returns {"onnx", "metadata", "obs_dim", "act_dim", "bytes"}.
+    checkpoint: a path or a loaded :class:`polymimic.policy.loader.Policy`; out_dir defaults
+    to the checkpoint's folder. Returns {"onnx", "metadata", "obs_dim", "act_dim", "bytes"}.
     """
-    from polymimic.viz.rollout import load_policy
-
-    policy = load_policy(checkpoint)
+    policy = load_policy(checkpoint, backend=BACKEND)
     stem = Path(policy.path).stem if policy.path else "policy"
     out = Path(out_dir) if out_dir is not None else Path(policy.path or ".").parent
     onnx_path = out / f"{stem}.onnx"
@@ -221,11 +222,9 @@ def check_onnx(onnx_path, checkpoint, steps: int = 100, clip=None, tol: float = 
     "gt_err_mean", "diverged_steps", "metadata_ok"}; ``passed`` needs max_abs_diff <= tol and
     finite actions at every step.
     """
-    from polymimic.viz.rollout import as_clip, clip_env, load_policy
-
     if int(steps) != steps or steps < 1:
         raise UserError(f"steps must be a positive integer, got {steps}")
-    policy = load_policy(checkpoint)
+    policy = load_policy(checkpoint, backend=BACKEND)
     sess = onnx_session(onnx_path)
     (inp,), (outp,) = sess.get_inputs(), sess.get_outputs()
     obs_dim = int(policy.data["obs_layout"]["obs_dim"])
@@ -244,8 +243,7 @@ def check_onnx(onnx_path, checkpoint, steps: int = 100, clip=None, tol: float = 
             and meta.get("obs_layout") == policy.data["obs_layout"]
             and meta.get("joint_names") == list(humanoid.JOINT_NAMES)
         )
-    clip = as_clip(clip if clip is not None else policy.clips[0])
-    env = clip_env(policy, clip)
+    env = policy.make_env([clip if clip is not None else policy.clips[0]])
     obs = env.reset()
     diffs, errs = [], []
     abs_sum, count, diverged = 0.0, 0, 0
@@ -264,7 +262,7 @@ def check_onnx(onnx_path, checkpoint, steps: int = 100, clip=None, tol: float = 
     d = np.asarray(diffs)
     return {
         "steps": len(errs),
-        "clip": clip.name,
+        "clip": env.library.clip_names[0],
         "max_abs_diff": float(d.max()),
         "mean_abs_diff": abs_sum / max(count, 1),
         "tolerance": tol,

@@ -20,22 +20,21 @@ from pathlib import Path
 import torch
 from tqdm import tqdm
 
-from polymimic import humanoid
+from polymimic.env.factory import env_device, make_env
 from polymimic.errors import UserError
+from polymimic.eval.evaluate import evaluate_actor
 from polymimic.learn import distributed
 from polymimic.learn.config import TrainConfig, _merge, config_to_dict, parse_override
 from polymimic.learn.train import (
     MetricsLog,
     _to_cpu,
-    build_actor,
-    env_device,
     improves,
-    make_env,
     progress_state,
     record_best,
     restore_progress,
 )
-from polymimic.policy.checkpoint import load_checkpoint, save_checkpoint
+from polymimic.policy.checkpoint import check_obs_layout, load_checkpoint, save_checkpoint
+from polymimic.policy.loader import build_actor, env_config_of, load_policy
 from polymimic.policy.networks import Actor, PolicyConfig, gaussian_log_prob
 from polymimic.utils import atomic_write
 
@@ -52,24 +51,17 @@ class ExpertBank:
 
     @classmethod
     def from_checkpoints(cls, paths: dict[str, str | Path]) -> ExpertBank:
-        experts, layout, first = {}, None, None
+        experts, first = {}, None
         for clip, path in paths.items():
             if path is None or not Path(path).is_file():
                 raise UserError(f"no expert checkpoint for clip '{clip}' (looked for {path})")
-            data = load_checkpoint(path)
-            if clip not in data.get("clips", []):
-                raise UserError(f"{path}: expert was trained on {data.get('clips')}, not '{clip}'")
-            if layout is None:
-                layout, first = data["obs_layout"], path
-            elif data["obs_layout"] != layout:
-                raise UserError(f"experts have incompatible observation layouts: {first} vs {path}")
-            from polymimic.learn.config import config_from_dict
-
-            cfg = config_from_dict(data["config"])
-            actor = build_actor(cfg, int(layout["obs_dim"]), humanoid.NUM_DOF)
-            actor.load_state_dict(data["actor"])
-            experts[clip] = actor
-        return cls(experts, layout)
+            expert = load_policy(path)
+            if clip not in expert.clips:
+                raise UserError(f"{path}: expert was trained on {expert.clips}, not '{clip}'")
+            first = first or expert
+            check_obs_layout(expert.obs_layout, first.obs_layout, str(path), f"expert {first.path}")
+            experts[clip] = expert.actor
+        return cls(experts, first.obs_layout)
 
     def to(self, device: str | torch.device) -> ExpertBank:
         self.experts = [e.to(device) for e in self.experts]
@@ -187,17 +179,18 @@ class DistillTrainer:
         if cfg.threads:
             torch.set_num_threads(cfg.threads)
         self.train_cfg = self._as_train_config()
-        distributed.init_from_env(env_device(self.train_cfg))
+        env_cfg = env_config_of(self.train_cfg)
+        distributed.init_from_env(env_device(env_cfg))
         self.main = distributed.is_main()
         rank = distributed.rank()
         torch.manual_seed(cfg.seed + 1000 * rank)
-        self.env = make_env(self.train_cfg, cfg.num_envs, seed_offset=1000 * rank)
-        if self.env.obs_layout != self.bank.obs_layout:
-            raise UserError("expert observation layout differs from the distillation environment's")
+        self.env = make_env(env_cfg, cfg.clips, cfg.num_envs, seed=env_cfg.seed + 1000 * rank)
+        check_obs_layout(self.bank.obs_layout, self.env.obs_layout, "the experts",
+                         "the distillation environment")  # fmt: skip
         self.device = self.env.device
         self.bank.to(self.device)
         # built on the CPU (the same initial weights for a seed on any device), then moved
-        self.student = build_actor(self.train_cfg, self.env.obs_dim, self.env.act_dim)
+        self.student = build_actor(cfg.policy, self.env.obs_dim, self.env.act_dim)
         self.student.to(self.device)
         self.opt = torch.optim.Adam(self.student.net.parameters(), lr=cfg.lr)
         d = cfg.dataset_size
@@ -232,8 +225,8 @@ class DistillTrainer:
         )
 
     def _restore(self, state: dict) -> None:
-        if state.get("obs_layout") != self.env.obs_layout:
-            raise UserError("checkpoint observation layout differs from this environment's")
+        last = str(self.run_dir / "checkpoints" / "last.pt")
+        check_obs_layout(state.get("obs_layout"), self.env.obs_layout, last, "this environment")
         self.student.load_state_dict(state["actor"])
         self.opt.load_state_dict(state["opt"])
         restore_progress(self, state)
@@ -311,9 +304,7 @@ class DistillTrainer:
         return {"nll": nll, "action_mse": mse, "lr": lr}
 
     def evaluate(self) -> dict:
-        from polymimic.eval.evaluate import evaluate_actor
-
-        return evaluate_actor(self.student, self.train_cfg, clips=list(self.cfg.clips))
+        return evaluate_actor(self.student, env_config_of(self.train_cfg), self.cfg.clips)
 
     def save(self, name: str) -> Path:
         payload = {

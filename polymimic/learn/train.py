@@ -16,7 +16,9 @@ from pathlib import Path
 import torch
 from tqdm import tqdm
 
+from polymimic.env.factory import env_device, make_env
 from polymimic.errors import UserError
+from polymimic.eval.evaluate import evaluate_actor
 from polymimic.learn import distributed
 from polymimic.learn.config import (
     TrainConfig,
@@ -26,47 +28,10 @@ from polymimic.learn.config import (
     parse_override,
 )
 from polymimic.learn.ppo import PPO, RolloutBuffer
-from polymimic.policy.checkpoint import load_checkpoint, save_checkpoint
-from polymimic.policy.networks import Actor, Critic, gaussian_log_prob
+from polymimic.policy.checkpoint import check_obs_layout, load_checkpoint, save_checkpoint
+from polymimic.policy.loader import build_actor, build_critic, env_config_of, load_policy
+from polymimic.policy.networks import gaussian_log_prob
 from polymimic.utils import atomic_write
-
-
-def env_device(cfg: TrainConfig) -> torch.device:
-    """The device the environment (and so the learner) of cfg runs on: cpu for the cpu backend,
-    the resolved warp device (``cuda:<LOCAL_RANK>`` by default) for the warp backend."""
-    from polymimic.env.tracking import TrackingEnvConfig
-
-    env_cfg = TrackingEnvConfig.from_dict({"seed": cfg.seed, **cfg.env})
-    if env_cfg.backend != "warp":
-        return torch.device("cpu")
-    from polymimic.sim.warp import resolve_device
-
-    return torch.device(resolve_device(env_cfg.device))
-
-
-def make_env(cfg: TrainConfig, num_envs: int, eval_mode: bool = False, seed_offset: int = 0):
-    from polymimic.env.tracking import TrackingEnv, TrackingEnvConfig
-    from polymimic.motion.library import MotionLibrary
-
-    env_cfg = TrackingEnvConfig.from_dict({"seed": cfg.seed, **cfg.env})
-    env_cfg.seed += seed_offset
-    if env_cfg.backend == "warp":  # the library's tensors on the simulator's device
-        env_cfg.device = str(env_device(cfg))
-        library = MotionLibrary.from_names(list(cfg.clips), device=env_cfg.device)
-    else:
-        library = MotionLibrary.from_names(list(cfg.clips))
-    return TrackingEnv(library, num_envs=num_envs, config=env_cfg, eval_mode=eval_mode)
-
-
-def build_actor(cfg: TrainConfig, obs_dim: int, act_dim: int) -> Actor:
-    p = cfg.policy
-    return Actor(
-        obs_dim, act_dim, tuple(p.actor_hidden), p.activation, p.action_std, p.init_output_scale
-    )
-
-
-def build_critic(cfg: TrainConfig, obs_dim: int) -> Critic:
-    return Critic(obs_dim, tuple(cfg.policy.critic_hidden), cfg.policy.activation)
 
 
 class MetricsLog:
@@ -133,17 +98,18 @@ class PPOTrainer:
         self.kind = kind
         if cfg.threads:
             torch.set_num_threads(cfg.threads)
-        distributed.init_from_env(env_device(cfg))
+        env_cfg = env_config_of(cfg)
+        distributed.init_from_env(env_device(env_cfg))
         self.main = distributed.is_main()
         rank = distributed.rank()
         torch.manual_seed(cfg.seed + 1000 * rank)
-        self.env = make_env(cfg, cfg.num_envs, seed_offset=1000 * rank)
+        self.env = make_env(env_cfg, cfg.clips, cfg.num_envs, seed=env_cfg.seed + 1000 * rank)
         self.obs_layout = self.env.obs_layout
         obs_dim, act_dim = self.env.obs_dim, self.env.act_dim
         # built on the CPU (the same initial weights for a given seed on any device), then moved
         self.device = self.env.device
-        self.actor = build_actor(cfg, obs_dim, act_dim).to(self.device)
-        self.critic = build_critic(cfg, obs_dim).to(self.device)
+        self.actor = build_actor(cfg.policy, obs_dim, act_dim).to(self.device)
+        self.critic = build_critic(cfg.policy, obs_dim).to(self.device)
         self.ppo = PPO(self.actor, self.critic, cfg.ppo)
         self.iteration = 0
         self.samples = 0
@@ -171,16 +137,17 @@ class PPOTrainer:
     # ---------------------------------------------------------------- checkpoints
     def _init_from(self, path) -> None:
         """Start from another policy's actor (stage 3 from a distilled student)."""
-        data = load_checkpoint(path, obs_layout=self.obs_layout)
-        self.actor.load_state_dict(data["actor"])
-        if "critic" in data:
-            self.critic.load_state_dict(data["critic"])
+        init = load_policy(path)
+        check_obs_layout(init.obs_layout, self.obs_layout, init.path, "this environment")
+        self.actor.load_state_dict(init.actor.state_dict())
+        if "critic" in init.data:
+            self.critic.load_state_dict(init.data["critic"])
         else:  # no critic in a student: warm-start its normaliser from the actor's
             self.critic.normalizer.load_state_dict(self.actor.normalizer.state_dict())
 
     def _restore(self, state: dict) -> None:
-        if state.get("obs_layout") != self.obs_layout:
-            raise UserError("checkpoint observation layout differs from this environment's")
+        last = str(self.ckpt_dir / "last.pt")
+        check_obs_layout(state.get("obs_layout"), self.obs_layout, last, "this environment")
         self.actor.load_state_dict(state["actor"])
         self.critic.load_state_dict(state["critic"])
         self.ppo.load_state_dict(state["ppo"])
@@ -239,9 +206,7 @@ class PPOTrainer:
         return obs, out
 
     def evaluate(self) -> dict:
-        from polymimic.eval.evaluate import evaluate_actor
-
-        return evaluate_actor(self.actor, self.cfg, clips=list(self.cfg.clips))
+        return evaluate_actor(self.actor, env_config_of(self.cfg), self.cfg.clips)
 
     def _log_eval(self, row: dict, final: bool = False) -> dict:
         ev = self.evaluate()

@@ -12,96 +12,64 @@ translucent green ghost, a camera following the pelvis, the clip name and the li
 
 from __future__ import annotations
 
-import math
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import torch
 
+from polymimic import dataset
 from polymimic.errors import UserError
-from polymimic.motion.clip import Clip
+from polymimic.eval.core import StepFrame, clip_steps, eval_steps, run_trials
+from polymimic.motion.clip import Clip, load_clip
+from polymimic.policy import loader
+from polymimic.policy.loader import Policy
 
-
-@dataclass
-class Policy:
-    """A checkpoint's actor ready to run: ``act(obs) -> (mean, std)`` on raw observations."""
-
-    actor: torch.nn.Module
-    cfg: object  # polymimic.learn.config.TrainConfig
-    data: dict  # the checkpoint dict (config, clips, obs_layout, sim, ...)
-    path: str = ""
-
-    @property
-    def clips(self) -> list[str]:
-        return list(self.data.get("clips") or self.cfg.clips)
-
-    @property
-    def kind(self) -> str:
-        return str(self.data.get("kind", ""))
-
-    def env_config(self):
-        """The TrackingEnvConfig the policy was trained with (its ``cfg.env`` overrides), on the
-        mujoco CPU backend whatever it trained on: one environment gains nothing from a GPU, and
-        a policy trained on warp/CUDA then renders and plays on any laptop."""
-        from polymimic.env.tracking import TrackingEnvConfig
-
-        env = {k: v for k, v in dict(self.cfg.env).items() if k != "device"}
-        env["backend"] = "cpu"
-        try:
-            return TrackingEnvConfig.from_dict(env)
-        except TypeError as e:
-            raise UserError(f"{self.path}: bad env config {self.cfg.env}: {e}") from None
+# One environment gains nothing from a GPU, and a policy trained on warp/CUDA then renders and
+# plays on any laptop.
+VIZ_BACKEND = "cpu"
 
 
 def load_policy(checkpoint) -> Policy:
-    """A :class:`Policy` from a checkpoint path (a Policy is passed through unchanged)."""
-    if isinstance(checkpoint, Policy):
-        return checkpoint
-    from polymimic.eval.evaluate import load_actor
-
-    actor, cfg, data = load_actor(checkpoint)  # checks the observation layout too
-    return Policy(actor, cfg, data, str(checkpoint))
+    """A checkpoint (path or :class:`Policy`) as the one-env tools run it: with the env
+    settings it was trained with, on the mujoco CPU backend whatever it trained on."""
+    return loader.load_policy(checkpoint, backend=VIZ_BACKEND)
 
 
 def as_clip(clip) -> Clip:
     """A Clip from a Clip, a clip name of the dataset spec, or a clip file path."""
     if isinstance(clip, Clip):
         return clip
-    from polymimic.dataset import resolve_clip
-    from polymimic.motion.clip import load_clip
-
-    return load_clip(resolve_clip(str(clip)))
+    return load_clip(dataset.resolve_clip(str(clip)))
 
 
-def clip_env(policy: Policy, clip: Clip):
-    """A one-env eval-mode TrackingEnv on ``clip`` with the policy's env settings."""
-    from polymimic.env.tracking import TrackingEnv
-    from polymimic.motion.library import MotionLibrary
+class _Recording:
+    """The recorder of one env's episode: frames until the episode ends (the env then resets
+    itself, so later states are no longer this episode's), and the steps it diverged at."""
 
-    env = TrackingEnv(MotionLibrary([clip]), num_envs=1, config=policy.env_config(), eval_mode=True)
-    layout = policy.data["obs_layout"]
-    if env.obs_layout != layout or env.obs_dim != int(layout["obs_dim"]):
-        raise UserError(
-            f"{policy.path}: the checkpoint's observation layout differs from this "
-            f"environment's (obs_dim {layout.get('obs_dim')} vs {env.obs_dim})"
-        )
-    return env
+    def __init__(self):
+        self.sim_qpos: list[np.ndarray] = []
+        self.ref_qpos: list[np.ndarray] = []
+        self.gt_err: list[float] = []
+        self.times: list[float] = []
+        self.steps = 0  # control steps of the episode seen so far
+        self.diverged: list[int] = []
+        self.ended = False
+
+    def __call__(self, frame: StepFrame) -> None:
+        if self.ended:
+            return
+        if frame.step > 0:
+            self.steps = frame.step
+            if bool(frame.diverged[0]):
+                self.diverged.append(frame.step)
+        if not bool(frame.in_episode[0]):
+            self.ended = True
+            return
+        self.sim_qpos.append(frame.sim_qpos[0].cpu().numpy())
+        self.ref_qpos.append(frame.ref_qpos[0].cpu().numpy())
+        self.gt_err.append(float(frame.gt_err[0]))
+        self.times.append(float(frame.times[0]))
 
 
-def _sim_qpos(env) -> np.ndarray:
-    """Env 0's simulated qpos with its spawn offset removed (the reference's frame)."""
-    q = env.sim.qpos[0].detach().double().clone()
-    q[:3] -= env.spawn_offset[0].double()
-    return q.numpy()
-
-
-def _ref_qpos(env) -> np.ndarray:
-    state = env.library.state(env.clip_ids[:1], env.times[:1])
-    return state.qpos[0].detach().double().numpy()
-
-
-@torch.inference_mode()
 def rollout_policy(checkpoint, clip, seconds: float | None = None) -> dict:
     """Run the policy (mean action) on ``clip`` from its start in a 1-env eval-mode env.
 
@@ -120,51 +88,32 @@ def rollout_policy(checkpoint, clip, seconds: float | None = None) -> dict:
     The clip's last control step ends the episode (truncation) and the env resets itself, so
     the state after that step is not recorded as a frame; its gt_err counts in the summary.
     """
-    from polymimic.env.metrics import FAIL_THRESHOLD
-
     policy = load_policy(checkpoint)
     clip = as_clip(clip)
-    env = clip_env(policy, clip)
+    env = policy.make_env([clip])  # one eval-mode env
     dt = float(env.dt)
-    steps = int(math.floor(clip.duration / dt + 1e-6))
+    steps = clip_steps(env)
     if seconds is not None:
         if not (np.isfinite(seconds) and seconds > 0):
             raise UserError(f"seconds must be > 0, got {seconds}")
-        steps = min(steps, max(1, int(math.floor(seconds / dt + 1e-6))))
-    if steps < 1:
+        steps = steps.clamp_max(max(1, int(eval_steps(seconds, dt))))
+    if int(steps[0]) < 1:
         raise UserError(f"clip '{clip.name}' is shorter than one control step ({dt:.4f} s)")
-
-    obs = env.reset()
-    sim_q, ref_q = [_sim_qpos(env)], [_ref_qpos(env)]
-    frame_err = [float(env.gt_err()[0])]
-    step_err, diverged = [], []
-    for step in range(1, steps + 1):
-        mean, _ = policy.actor.act(obs)
-        obs, _, terminated, truncated, info = env.step(mean)
-        step_err.append(float(info["gt_err"][0]))
-        if bool(info["diverged"][0]):
-            diverged.append(step)
-        if bool(terminated[0] | truncated[0]):
-            break  # the env has reset itself: its state is no longer this episode's
-        sim_q.append(_sim_qpos(env))
-        ref_q.append(_ref_qpos(env))
-        frame_err.append(step_err[-1])
-    errs = np.asarray(step_err, dtype=np.float64)
-    finite = np.where(np.isfinite(errs), errs, np.inf)  # a divergence counts as a failure
-    n = len(sim_q)
+    rec = _Recording()
+    trial = run_trials(policy.actor, env, steps, recorder=rec)
     return {
         "clip": clip.name,
         "dt": dt,
         "fps": 1.0 / dt,
-        "steps": len(step_err),
-        "times": np.arange(n) * dt,
-        "sim_qpos": np.stack(sim_q),
-        "ref_qpos": np.stack(ref_q),
-        "gt_err": np.asarray(frame_err, dtype=np.float64),
-        "gt_err_mean": float(np.mean(finite)),
-        "gt_err_max": float(np.max(finite)),
-        "success": bool(np.max(finite) <= FAIL_THRESHOLD),
-        "diverged_steps": diverged,
+        "steps": rec.steps,
+        "times": np.asarray(rec.times),
+        "sim_qpos": np.stack(rec.sim_qpos),
+        "ref_qpos": np.stack(rec.ref_qpos),
+        "gt_err": np.asarray(rec.gt_err, dtype=np.float64),
+        "gt_err_mean": float(trial.gt_err[0]),
+        "gt_err_max": float(trial.gt_err_max[0]),
+        "success": bool(not trial.failed[0]),
+        "diverged_steps": rec.diverged,
     }
 
 
@@ -188,7 +137,7 @@ def render_policy(
     ``return_frames``). Returns render_rollout's dict plus ``"gt_err_mean"``,
     ``"gt_err_max"`` and ``"success"`` of the rollout.
     """
-    from polymimic.viz.render import render_rollout
+    from polymimic.viz.render import render_rollout  # OpenGL and ffmpeg only when rendering
 
     policy = load_policy(checkpoint)
     r = rollout_policy(policy, clip, seconds=seconds)
