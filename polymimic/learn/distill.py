@@ -58,7 +58,8 @@ class ExpertBank:
             expert = load_policy(path)
             if clip not in expert.clips:
                 raise UserError(f"{path}: expert was trained on {expert.clips}, not '{clip}'")
-            first = first or expert
+            if first is None:
+                first = expert
             check_obs_layout(expert.obs_layout, first.obs_layout, str(path), f"expert {first.path}")
             experts[clip] = expert.actor
         return cls(experts, first.obs_layout)
