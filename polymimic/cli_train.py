@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 from pathlib import Path
 
@@ -75,11 +76,13 @@ def _cmd_train_unified(args) -> None:
         cfg = make_config(args.preset, args.set, clips=clips)
         init = getattr(args, "init", None)
         if kind == "finetune":
-            from polymimic.eval.evaluate import load_actor
+            from polymimic.policy.loader import load_policy
 
-            _, student_cfg, _ = load_actor(init)  # validates the file first
-            student = {"policy": student_cfg.policy, "env": student_cfg.env}
-            cfg = merge(cfg, {**student, "freeze_actor_normalizer": True})
+            student = load_policy(init)  # validates the file first
+            # its env settings, re-seeded by this run's seed
+            env = dataclasses.replace(student.trained_env_config, seed=0)
+            cfg = merge(cfg, {"policy": student.policy_config, "env": env})
+            cfg = merge(cfg, {"freeze_actor_normalizer": True})
             cfg = apply_overrides(cfg, args.set)  # --set still wins (e.g. env.backend=warp)
         summary = PPOTrainer(cfg, run, init_checkpoint=init, kind=kind).train()
     print(json.dumps(summary, indent=2))
@@ -160,7 +163,8 @@ def _cmd_demo(args) -> None:
     """Evaluate the committed unified policy on its clips and render each beside its reference."""
     import time
 
-    from polymimic.eval.evaluate import evaluate_checkpoint, format_results
+    from polymimic.eval.evaluate import evaluate_policy, format_results
+    from polymimic.policy.loader import load_policy
     from polymimic.viz.rollout import render_policy
 
     if args.checkpoint:
@@ -171,13 +175,14 @@ def _cmd_demo(args) -> None:
     if not ckpt.is_file():
         raise UserError(f"{ckpt}: no unified policy there (train one: `polymimic pipeline`)")
     t0 = time.perf_counter()
-    results = evaluate_checkpoint(ckpt)
+    policy = load_policy(ckpt)
+    results = evaluate_policy(policy)
     print(format_results(results))
     print(f"evaluated {len(results['clips'])} clips in {time.perf_counter() - t0:.1f} s")
     out = Path(args.out)
     for clip in results["clips"]:
         info = render_policy(
-            ckpt,
+            policy,
             clip,
             out / f"{clip}.mp4",
             seconds=args.seconds,

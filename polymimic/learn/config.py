@@ -9,7 +9,7 @@ resolved config is stored in every checkpoint and run folder (``config.json``).
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 from polymimic.configs import Config, apply_overrides, from_dict, merge, param, to_dict
 from polymimic.env.tracking import TrackingEnvConfig
@@ -81,11 +81,6 @@ class DistillConfig(RunConfig):
         missing = [c for c in self.clips if c not in self.experts]
         if missing:
             raise UserError(f"no expert given for clip(s): {', '.join(missing)}")
-
-
-def env_config_of(cfg: TrainConfig | DistillConfig, seed_offset: int = 0) -> TrackingEnvConfig:
-    """The environment a run trains in: its env section, seeded by the run's seed."""
-    return replace(cfg.env, seed=cfg.seed + seed_offset)
 
 
 # ---------------------------------------------------------------- presets

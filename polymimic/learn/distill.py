@@ -15,20 +15,20 @@ from pathlib import Path
 
 import torch
 
-from polymimic import humanoid
 from polymimic.configs import apply_overrides
+from polymimic.env.factory import env_device, make_env
 from polymimic.errors import UserError
+from polymimic.eval.evaluate import evaluate_actor
 from polymimic.learn import distributed
 from polymimic.learn.config import (
     DistillConfig,
     TrainConfig,
-    config_from_dict,
     config_to_dict,
     distill_config_from_dict,
 )
-from polymimic.learn.train import build_actor, env_device, make_env
 from polymimic.learn.trainer import Schedule, Trainer, to_cpu
-from polymimic.policy.checkpoint import load_checkpoint
+from polymimic.policy.checkpoint import check_obs_layout
+from polymimic.policy.loader import build_actor, env_config_of, load_policy
 from polymimic.policy.networks import Actor, gaussian_log_prob
 
 
@@ -44,22 +44,18 @@ class ExpertBank:
 
     @classmethod
     def from_checkpoints(cls, paths: dict[str, str | Path]) -> ExpertBank:
-        experts, layout, first = {}, None, None
+        experts, first = {}, None
         for clip, path in paths.items():
             if path is None or not Path(path).is_file():
                 raise UserError(f"no expert checkpoint for clip '{clip}' (looked for {path})")
-            data = load_checkpoint(path)
-            if clip not in data.get("clips", []):
-                raise UserError(f"{path}: expert was trained on {data.get('clips')}, not '{clip}'")
-            if layout is None:
-                layout, first = data["obs_layout"], path
-            elif data["obs_layout"] != layout:
-                raise UserError(f"experts have incompatible observation layouts: {first} vs {path}")
-            cfg = config_from_dict(data["config"])
-            actor = build_actor(cfg, int(layout["obs_dim"]), humanoid.NUM_DOF)
-            actor.load_state_dict(data["actor"])
-            experts[clip] = actor
-        return cls(experts, layout)
+            expert = load_policy(path)
+            if clip not in expert.clips:
+                raise UserError(f"{path}: expert was trained on {expert.clips}, not '{clip}'")
+            if first is None:
+                first = expert
+            check_obs_layout(expert.obs_layout, first.obs_layout, str(path), f"expert {first.path}")
+            experts[clip] = expert.actor
+        return cls(experts, first.obs_layout)
 
     def to(self, device: str | torch.device) -> ExpertBank:
         self.experts = [e.to(device) for e in self.experts]
@@ -107,14 +103,15 @@ class DistillTrainer(Trainer):
         self.cfg = cfg
         self.bank = ExpertBank.from_checkpoints({c: cfg.experts[c] for c in cfg.clips})
         self.train_cfg = self._as_train_config()
-        seed_offset = self._init_process(env_device(self.train_cfg), cfg.threads, cfg.seed)
-        self.env = make_env(self.train_cfg, cfg.num_envs, seed_offset=seed_offset)
-        if self.env.obs_layout != self.bank.obs_layout:
-            raise UserError("expert observation layout differs from the distillation environment's")
+        env_cfg = env_config_of(self.train_cfg)
+        seed_offset = self._init_process(env_device(env_cfg), cfg.threads, cfg.seed)
+        self.env = make_env(env_cfg, cfg.clips, cfg.num_envs, seed=env_cfg.seed + seed_offset)
+        check_obs_layout(self.bank.obs_layout, self.env.obs_layout, "the experts",
+                         "the distillation environment")  # fmt: skip
         self.device = self.env.device
         self.bank.to(self.device)
         # built on the CPU (the same initial weights for a seed on any device), then moved
-        self.student = build_actor(self.train_cfg, self.env.obs_dim, self.env.act_dim)
+        self.student = build_actor(cfg.policy, self.env.obs_dim, self.env.act_dim)
         self.student.to(self.device)
         self.opt = torch.optim.Adam(self.student.net.parameters(), lr=cfg.lr)
         d = cfg.dataset_size
@@ -227,9 +224,7 @@ class DistillTrainer(Trainer):
         return {"nll": nll, "action_mse": mse, "lr": lr}
 
     def evaluate(self) -> dict:
-        from polymimic.eval.evaluate import evaluate_actor
-
-        return evaluate_actor(self.student, self.train_cfg, clips=list(self.cfg.clips))
+        return evaluate_actor(self.student, env_config_of(self.train_cfg), self.cfg.clips)
 
     def payload(self) -> dict:
         return {

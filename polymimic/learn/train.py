@@ -7,53 +7,20 @@ critic and environment, collects rollouts and updates.
 from __future__ import annotations
 
 import time
-from dataclasses import replace
 from pathlib import Path
 
 import torch
 
 from polymimic.configs import apply_overrides
+from polymimic.env.factory import env_device, make_env
+from polymimic.eval.evaluate import evaluate_actor
 from polymimic.learn import distributed
-from polymimic.learn.config import TrainConfig, config_from_dict, config_to_dict, env_config_of
+from polymimic.learn.config import TrainConfig, config_from_dict, config_to_dict
 from polymimic.learn.ppo import PPO, RolloutBuffer
 from polymimic.learn.trainer import Schedule, Trainer, to_cpu
-from polymimic.policy.checkpoint import load_checkpoint
-from polymimic.policy.networks import Actor, Critic, gaussian_log_prob
-
-
-def env_device(cfg: TrainConfig) -> torch.device:
-    """The device the environment (and so the learner) of cfg runs on: cpu for the cpu backend,
-    the resolved warp device (``cuda:<LOCAL_RANK>`` by default) for the warp backend."""
-    env_cfg = env_config_of(cfg)
-    if env_cfg.backend != "warp":
-        return torch.device("cpu")
-    from polymimic.sim.warp import resolve_device
-
-    return torch.device(resolve_device(env_cfg.device))
-
-
-def make_env(cfg: TrainConfig, num_envs: int, eval_mode: bool = False, seed_offset: int = 0):
-    from polymimic.env.tracking import TrackingEnv
-    from polymimic.motion.library import MotionLibrary
-
-    env_cfg = env_config_of(cfg, seed_offset)
-    if env_cfg.backend == "warp":  # the library's tensors on the simulator's device
-        env_cfg = replace(env_cfg, device=str(env_device(cfg)))
-        library = MotionLibrary.from_names(list(cfg.clips), device=env_cfg.device)
-    else:
-        library = MotionLibrary.from_names(list(cfg.clips))
-    return TrackingEnv(library, num_envs=num_envs, config=env_cfg, eval_mode=eval_mode)
-
-
-def build_actor(cfg: TrainConfig, obs_dim: int, act_dim: int) -> Actor:
-    p = cfg.policy
-    return Actor(
-        obs_dim, act_dim, tuple(p.actor_hidden), p.activation, p.action_std, p.init_output_scale
-    )
-
-
-def build_critic(cfg: TrainConfig, obs_dim: int) -> Critic:
-    return Critic(obs_dim, tuple(cfg.policy.critic_hidden), cfg.policy.activation)
+from polymimic.policy.checkpoint import check_obs_layout
+from polymimic.policy.loader import build_actor, build_critic, env_config_of, load_policy
+from polymimic.policy.networks import gaussian_log_prob
 
 
 class PPOTrainer(Trainer):
@@ -78,14 +45,15 @@ class PPOTrainer(Trainer):
             kind = state.get("kind", kind)
         self.cfg = cfg
         self.kind = kind
-        seed_offset = self._init_process(env_device(cfg), cfg.threads, cfg.seed)
-        self.env = make_env(cfg, cfg.num_envs, seed_offset=seed_offset)
+        env_cfg = env_config_of(cfg)
+        seed_offset = self._init_process(env_device(env_cfg), cfg.threads, cfg.seed)
+        self.env = make_env(env_cfg, cfg.clips, cfg.num_envs, seed=env_cfg.seed + seed_offset)
         self.obs_layout = self.env.obs_layout
         obs_dim, act_dim = self.env.obs_dim, self.env.act_dim
         # built on the CPU (the same initial weights for a given seed on any device), then moved
         self.device = self.env.device
-        self.actor = build_actor(cfg, obs_dim, act_dim).to(self.device)
-        self.critic = build_critic(cfg, obs_dim).to(self.device)
+        self.actor = build_actor(cfg.policy, obs_dim, act_dim).to(self.device)
+        self.critic = build_critic(cfg.policy, obs_dim).to(self.device)
         self.ppo = PPO(self.actor, self.critic, cfg.ppo)
         if init_checkpoint is not None:
             self._init_from(init_checkpoint)
@@ -120,10 +88,11 @@ class PPOTrainer(Trainer):
     # ---------------------------------------------------------------- checkpoints
     def _init_from(self, path) -> None:
         """Start from another policy's actor (stage 3 from a distilled student)."""
-        data = load_checkpoint(path, obs_layout=self.obs_layout)
-        self.actor.load_state_dict(data["actor"])
-        if "critic" in data:
-            self.critic.load_state_dict(data["critic"])
+        init = load_policy(path)
+        check_obs_layout(init.obs_layout, self.obs_layout, init.path, "this environment")
+        self.actor.load_state_dict(init.actor.state_dict())
+        if "critic" in init.data:
+            self.critic.load_state_dict(init.data["critic"])
         else:  # no critic in a student: warm-start its normaliser from the actor's
             self.critic.normalizer.load_state_dict(self.actor.normalizer.state_dict())
 
@@ -180,9 +149,7 @@ class PPOTrainer(Trainer):
         return obs, out
 
     def evaluate(self) -> dict:
-        from polymimic.eval.evaluate import evaluate_actor
-
-        return evaluate_actor(self.actor, self.cfg, clips=list(self.cfg.clips))
+        return evaluate_actor(self.actor, env_config_of(self.cfg), self.cfg.clips)
 
     def is_best_candidate(self) -> bool:
         # before the first actor update the actor is still the initial policy: not a candidate

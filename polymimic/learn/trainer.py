@@ -23,7 +23,7 @@ from tqdm import tqdm
 from polymimic.errors import UserError
 from polymimic.learn import distributed
 from polymimic.learn.config import config_to_dict
-from polymimic.policy.checkpoint import load_checkpoint, save_checkpoint
+from polymimic.policy.checkpoint import check_obs_layout, load_checkpoint, save_checkpoint
 from polymimic.utils import atomic_write
 
 
@@ -256,8 +256,8 @@ class Trainer:
         return seed_offset
 
     def _resume(self, state: dict) -> None:
-        if state.get("obs_layout") != self.env.obs_layout:
-            raise UserError("checkpoint observation layout differs from this environment's")
+        last = str(self.run_dir / "checkpoints" / "last.pt")
+        check_obs_layout(state.get("obs_layout"), self.env.obs_layout, last, "this environment")
         self.restore(state)
         self._restore_progress(state)
 
