@@ -67,3 +67,25 @@ def test_no_import_cycle_among_the_package_folders():
     graph = import_graph()
     assert "learn" in graph and "env" in graph["learn"]  # the graph sees real imports
     assert find_cycle(graph) is None, f"import cycle: {' -> '.join(find_cycle(graph))}"
+
+
+# lowest first: a unit imports only from its own layer or the layers before it
+LAYERS = [
+    {"errors", "utils", "configs", "rotations", "humanoid", "dataset"},
+    {"motion"},
+    {"sim"},
+    {"env"},
+    {"policy"},
+    {"eval"},
+    {"learn"},
+    {"viz", "export"},
+    {"cli", "cli_train", "cli_viz"},
+]
+
+
+def test_folders_import_only_downwards():
+    rank = {unit: i for i, layer in enumerate(LAYERS) for unit in layer}
+    graph = import_graph()
+    assert set(graph) <= set(rank), f"units without a layer: {set(graph) - set(rank)}"
+    upward = [(a, b) for a, deps in graph.items() for b in deps if rank[b] > rank[a]]
+    assert not upward, f"imports against the layering: {upward}"

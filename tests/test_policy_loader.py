@@ -1,10 +1,8 @@
 """One loader (checkpoint -> policy + env settings), one evaluation core, the humanoid signature."""
 
-import ast
 import dataclasses
 import hashlib
 import re
-from pathlib import Path
 
 import mujoco
 import numpy as np
@@ -208,23 +206,3 @@ def test_checkpoints_of_another_body_are_refused(tmp_path, path, monkeypatch):
         with pytest.raises(UserError, match="different humanoid") as e:
             load_policy(p)
         assert "\n" not in str(e.value) and str(p) in str(e.value)
-
-
-# ------------------------------------------------------------------ layering
-
-
-def _imported_folders(folder: str) -> set[str]:
-    out = set()
-    pkg = Path(__file__).resolve().parent.parent / "polymimic"
-    for f in (pkg / folder).glob("*.py"):
-        for node in ast.walk(ast.parse(f.read_text())):
-            if isinstance(node, ast.ImportFrom) and (node.module or "").startswith("polymimic."):
-                out.add(node.module.split(".")[1])
-            elif isinstance(node, ast.Import):
-                out |= {a.name.split(".")[1] for a in node.names if a.name.startswith("polymimic.")}
-    return out
-
-
-@pytest.mark.parametrize("folder", ["env", "policy", "eval"])
-def test_lower_folders_do_not_import_the_trainers(folder):
-    assert not _imported_folders(folder) & {"learn", "viz", "export"}

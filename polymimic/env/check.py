@@ -13,8 +13,10 @@ import numpy as np
 import torch
 
 from polymimic import humanoid
+from polymimic.env.tracking import TrackingEnv, TrackingEnvConfig
 from polymimic.errors import UserError
 from polymimic.motion.clip import Clip, clip_from_qpos
+from polymimic.motion.library import MotionLibrary
 
 AGENTS = ("zero", "random", "reference")
 
@@ -35,7 +37,6 @@ def demo_clip(name: str = "demo_sway", seconds: float = 2.0, fps: float = 30.0) 
 
 
 def _library(clip):
-    from polymimic.motion.library import MotionLibrary
 
     if isinstance(clip, Clip):
         return MotionLibrary([clip])
@@ -46,7 +47,6 @@ def _library(clip):
 
 def run_check(clip="walk", agent: str = "zero", seed: int = 0, config=None) -> dict:
     """One episode (one env) from t = 0 of the clip; returns numbers and a ``text`` summary."""
-    from polymimic.env.tracking import TrackingEnv, TrackingEnvConfig
 
     if agent not in AGENTS:
         raise UserError(f"unknown agent '{agent}' (choose from {', '.join(AGENTS)})")

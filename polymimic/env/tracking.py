@@ -32,7 +32,7 @@ from polymimic.env import rewards as R
 from polymimic.env import terminations as T
 from polymimic.errors import UserError
 from polymimic.rotations import quat_to_matrix
-from polymimic.sim.base import BACKENDS, SimConfig
+from polymimic.sim.base import BACKENDS, SimConfig, make_sim
 
 Tensor = torch.Tensor
 
@@ -119,8 +119,6 @@ class TrackingEnv:
         self.num_envs = n = int(num_envs)
         self.eval_mode = bool(eval_mode)
         if sim is None:
-            from polymimic.sim.base import make_sim
-
             sim = make_sim(n, cfg.sim, backend=cfg.backend, device=cfg.device)
         if sim.num_envs != n:
             raise ValueError(f"sim has {sim.num_envs} envs, env wants {n}")

@@ -11,17 +11,23 @@ from __future__ import annotations
 
 import csv
 import json
+import multiprocessing
+import os
+import shutil
 import statistics
 import time
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass
 from pathlib import Path
 
 from polymimic.configs import Config, apply_overrides, from_dict, merge, param, to_dict
 from polymimic.dataset import PAPER_CLIPS, SHIPPED_EXPERTS
 from polymimic.errors import UserError
+from polymimic.eval.evaluate import evaluate_checkpoint
 from polymimic.learn.config import DISTILL_PRESETS, TRAIN_PRESETS, DistillConfig, TrainConfig
 from polymimic.learn.distill import DistillTrainer
 from polymimic.learn.train import PPOTrainer
+from polymimic.policy.checkpoint import slim_checkpoint
 from polymimic.utils import atomic_write
 
 PAPER_RATIOS = (0.0, 0.25, 0.75)  # BC only; 75% BC + 25% DAgger; 25% BC + 75% DAgger
@@ -106,9 +112,6 @@ def variant_slug(ratio: float) -> str:
 def release_run(run: Path, out_dir: Path, slug: str) -> Path:
     """A run's best policy as a small checkpoint ``out_dir/checkpoints/<slug>.pt`` and its logs
     in ``out_dir/runs/<slug>/``: what Table 1 is evaluated from and its plots are drawn from."""
-    import shutil
-
-    from polymimic.policy.checkpoint import slim_checkpoint
 
     ckpt = slim_checkpoint(run / "checkpoints" / "best.pt", out_dir / "checkpoints" / f"{slug}.pt")
     logs = out_dir / "runs" / slug
@@ -255,9 +258,6 @@ def _run_jobs(jobs: list[Job], workers: int, show_progress: bool, threads: int =
             print(f"[pipeline] {job.name}: {job.run}", flush=True)
             run_job(job, threads, show_progress=show_progress)
         return
-    import multiprocessing
-    import os
-    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 
     threads = threads or max(1, (os.cpu_count() or 1) // workers)
     pending, running, finished = list(jobs), {}, set()
@@ -305,7 +305,6 @@ def run_pipeline(
     interrupted pipeline continues where it stopped; ``jobs`` trains that many at once.
     ``overrides``: ``FIELD=VALUE`` of the preset's :class:`PipelinePreset`, e.g.
     ``distill.lr=1e-4`` or ``finetune.ppo.actor_lr=1e-5``."""
-    from polymimic.eval.evaluate import evaluate_checkpoint
 
     if preset not in PIPELINE_PRESETS:
         raise UserError(

@@ -28,6 +28,8 @@ import numpy as np
 import torch
 
 from polymimic.errors import UserError
+from polymimic.motion.clip import clip_from_qpos
+from polymimic.motion.retarget import retarget
 from polymimic.rotations import axis_rotation, matrix_to_quat, quat_slerp, quat_to_matrix
 
 # v_mj = P @ v_file for the (x left, y up, z forward) file frame.
@@ -401,8 +403,6 @@ def import_bvh(
     end_s: float | None = None,
 ):
     """Read an ACCAD-skeleton BVH file and return it retargeted onto the SMPL humanoid."""
-    from polymimic.motion.clip import clip_from_qpos
-    from polymimic.motion.retarget import retarget
 
     path = Path(path)
     motion = load_bvh_motion(path, fps=fps, start_s=start_s, end_s=end_s)

@@ -6,6 +6,8 @@ from pathlib import Path
 
 from polymimic.dataset import ClipSpec, clips_dir, load_spec
 from polymimic.errors import UserError
+from polymimic.motion.amass import import_amass
+from polymimic.motion.bvh import import_bvh
 from polymimic.motion.clip import Clip, save_clip
 
 SUFFIXES = (".bvh", ".npz")
@@ -25,12 +27,8 @@ def import_file(
     name = name or path.stem
     suffix = path.suffix.lower()
     if suffix == ".bvh":
-        from polymimic.motion.bvh import import_bvh
-
         return import_bvh(path, name=name, fps=fps, start_s=start_s, end_s=end_s)
     if suffix == ".npz":
-        from polymimic.motion.amass import import_amass
-
         return import_amass(path, name=name, fps=fps, start_s=start_s, end_s=end_s)
     raise UserError(f"{path}: unsupported motion file type '{suffix}' (expected .bvh or .npz)")
 

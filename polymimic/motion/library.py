@@ -19,6 +19,7 @@ import torch
 
 from polymimic import humanoid
 from polymimic import rotations as rot
+from polymimic.dataset import resolve_clip
 from polymimic.errors import UserError
 from polymimic.motion.clip import Clip, load_clip
 
@@ -158,7 +159,6 @@ class MotionLibrary:
     @classmethod
     def from_names(cls, names: Sequence[str], **kwargs) -> MotionLibrary:
         """Clip names from the dataset spec (or clip file paths), see dataset.resolve_clip."""
-        from polymimic.dataset import resolve_clip
 
         return cls.from_files([resolve_clip(n) for n in names], **kwargs)
 

@@ -28,8 +28,11 @@ import mujoco
 import numpy as np
 
 from polymimic import humanoid
+from polymimic.dataset import clips_dir, load_spec
 from polymimic.errors import UserError
+from polymimic.motion.bvh import load_bvh_motion
 from polymimic.motion.clip import Clip, forward_kinematics, load_clip
+from polymimic.motion.retarget import FOOT_POINTS, scale_source
 from polymimic.rotations import quat_angle_between
 
 GOALS = {
@@ -100,7 +103,6 @@ def check_clip(
                 f"{clip.name}: clip has {clip.num_frames} frames but its source gives "
                 f"{len(scaled.positions)}; re-import it (`polymimic motions import`)"
             )
-        from polymimic.motion.retarget import FOOT_POINTS
 
         body = [humanoid.BODY_INDEX[b] for b, _ in FOOT_POINTS]
         src = [scaled.names.index(j) for _, j in FOOT_POINTS]
@@ -134,8 +136,6 @@ def check_clip(
 
 def source_for(spec_source: Path, fps: float, start_s=None, end_s=None):
     """The scaled source of a BVH file, read with the same crop and frame rate."""
-    from polymimic.motion.bvh import load_bvh_motion
-    from polymimic.motion.retarget import scale_source
 
     motion = load_bvh_motion(spec_source, fps=fps, start_s=start_s, end_s=end_s)
     return scale_source(motion)
@@ -148,7 +148,6 @@ def check_shipped(names: list[str] | None = None) -> list[dict]:
     its source) gets a row with "error" and ok False. Sources other than BVH get only the
     source-free figures (penetration, jumps).
     """
-    from polymimic.dataset import clips_dir, load_spec
 
     specs, _ = load_spec()
     known = [s.name for s in specs]
