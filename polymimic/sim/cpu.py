@@ -23,6 +23,29 @@ position gain is explicit; its damping is implicit (``implicitfast``) only while
 not clamped, so a saturated PD on the light hands/wrists/toes integrates as an undamped
 bang-bang system. Hence ``SimConfig.torque_limit=None`` (no clamp) by default. Holding a
 reference pose is stable either way.
+
+Physics rate (``benchmarks/physics_stability.py``, 64 envs x 3 s from walk's first frame,
+targets = that pose + U(+-a) redrawn each control step; share of envs diverged; raw cost per
+env per control step on the 2-core machine, 2026-12-15, other jobs running):
+
+============================  ========  ======  =======  ==============
+setting (30 Hz control)       U(+-0.5)  U(+-1)  U(+-pi)  us / env step
+============================  ========  ======  =======  ==============
+1/120 s x 4 (default)         0 %       0 %     100 %    117
+1/60 s x 2                    0 %       30 %    100 %    57
+1/60 s x 2, contact tc 0.04   0 %       34 %    100 %    58
+1/60 s x 2, armature 0.05     0 %       6 %     100 %    62
+1/60 s x 2, implicit          0 %       0 %     16 %     150
+1/90 s x 3                    0 %       0 %     100 %    88
+============================  ========  ======  =======  ==============
+
+At 1/60 s the first divergences are on hips, knees, shoulders and the torso, not on the light
+distal bodies, and a longer contact time constant does not help; the full ``implicit``
+integrator (velocity-dependent forces implicit) removes them but costs more than 1/120 s x 4.
+A single hinge under this PD is stable at 1/60 s (spectral radius 0.83 with the implicit
+damping, computed per dof from the effective inertia), so the instability is the coupled
+multi-body dynamics at large target jumps. Residual actions (cpu preset: at most 0.5 rad from
+the reference) stay inside the stable range at 1/60 s; absolute actions (pi * a) do not.
 """
 
 from __future__ import annotations
