@@ -23,31 +23,59 @@ def _cmd_humanoid(args) -> None:
     print(f"wrote {args.out}")
 
 
-def _cmd_motions_list(args) -> None:
-    from polymimic.dataset import clips_dir, load_spec
+def _licence_summary(meta: dict) -> str:
+    """A clip's licence for `motions list`: its licence field, else the licence named in its
+    attribution text ("... licensed under CC BY 3.0 (...)"), else its attribution."""
+    if meta.get("licence"):
+        return str(meta["licence"])
+    text = str(meta.get("attribution") or "")
+    if "licensed under " in text:
+        return text.split("licensed under ", 1)[1].split(" (", 1)[0].strip(" .")
+    return text or "-"
+
+
+def _clip_row(path: Path, row: dict) -> dict:
     from polymimic.motion.clip import ClipError, load_clip
 
+    try:
+        clip = load_clip(path)
+    except ClipError:
+        row["status"] = "not imported" if not path.exists() else "unreadable"
+        return row
+    row.update(frames=clip.num_frames, seconds=round(clip.duration, 3), fps=clip.fps)
+    row["licence"] = _licence_summary(clip.meta)
+    if clip.meta.get("attribution"):
+        row["attribution"] = clip.meta["attribution"]
+    row.setdefault("source", Path(clip.source).name if clip.source else "-")
+    return row
+
+
+def _cmd_motions_list(args) -> None:
+    from polymimic.dataset import clips_dir, load_spec
+    from polymimic.motion.importer import expand_sources
+
     rows = []
-    for spec in load_spec()[0]:
-        path = clips_dir() / f"{spec.name}.npz"
-        row = {"name": spec.name, "source": str(spec.source.name), "frames": None, "seconds": None}
-        if spec.start_s is not None or spec.end_s is not None:
-            row["crop_s"] = [spec.start_s, spec.end_s]
-        try:
-            clip = load_clip(path)
-            row.update(frames=clip.num_frames, seconds=round(clip.duration, 3), fps=clip.fps)
-        except ClipError:
-            row["status"] = "not imported"
-        rows.append(row)
+    if args.paths:
+        for path in expand_sources([Path(p) for p in args.paths], (".npz",)):
+            rows.append(_clip_row(path, {"name": path.stem, "path": str(path)}))
+    else:
+        for spec in load_spec()[0]:
+            row = {"name": spec.name, "source": str(spec.source.name)}
+            if spec.start_s is not None or spec.end_s is not None:
+                row["crop_s"] = [spec.start_s, spec.end_s]
+            rows.append(_clip_row(clips_dir() / f"{spec.name}.npz", row))
     if args.json:
         print(json.dumps(rows, indent=2))
         return
-    print(f"{'name':<15} {'frames':>6} {'seconds':>8}  source")
+    print(f"{'name':<15} {'frames':>6} {'seconds':>8}  {'licence':<12}  source")
     for r in rows:
-        frames = r["frames"] if r["frames"] is not None else "-"
-        secs = f"{r['seconds']:.2f}" if r["seconds"] is not None else "-"
+        frames = r.get("frames", "-")
+        secs = f"{r['seconds']:.2f}" if "seconds" in r else "-"
         crop = f"  (crop {r['crop_s'][0]}-{r['crop_s'][1]} s)" if "crop_s" in r else ""
-        print(f"{r['name']:<15} {frames:>6} {secs:>8}  {r['source']}{crop}")
+        status = f"  [{r['status']}]" if "status" in r else ""
+        licence = r.get("licence", "-")
+        print(f"{r['name']:<15} {frames:>6} {secs:>8}  {licence:<12}  {r.get('source', '-')}"
+              f"{crop}{status}")  # fmt: skip
 
 
 def _cmd_motions_import(args) -> None:
@@ -59,28 +87,36 @@ def _cmd_motions_import(args) -> None:
     else:
         if not args.out:
             raise UserError("--out DIR is required when importing your own files")
-        written = import_paths([Path(s) for s in args.sources], Path(args.out), fps=args.fps)
+        written = import_paths(
+            [Path(s) for s in args.sources], Path(args.out), fps=args.fps, fps_in=args.fps_in,
+            up=args.up, licence=args.licence,
+        )  # fmt: skip
     for path in written:
         print(f"wrote {path}")
 
 
 def _cmd_motions_export(args) -> None:
     from polymimic.dataset import resolve_clip
-    from polymimic.motion.amass import export_amass
+    from polymimic.motion.amass import export_amass, export_filename
     from polymimic.motion.clip import load_clip
+    from polymimic.motion.importer import check_out_dir
 
     clip = load_clip(resolve_clip(args.clip))
-    out = Path(args.out) if args.out else Path(f"{clip.name}_amass.npz")
-    export_amass(clip, out)
+    name = export_filename(clip.name, args.format)
+    out = Path(args.out) if args.out else Path(name)
+    if out.is_dir():
+        out = out / name
+    check_out_dir(out.parent, f"--out {out}: the folder")
+    export_amass(clip, out, args.format)
     print(f"wrote {out}")
 
 
 def _cmd_motions_check(args) -> None:
-    from polymimic.motion.quality import check_shipped, format_table
+    from polymimic.motion.quality import check_paths, format_table
 
-    rows = check_shipped(names=args.clips or None)
+    rows = check_paths(args.targets, fps=args.fps, up=args.up, fps_in=args.fps_in)
     print(json.dumps(rows, indent=2) if args.json else format_table(rows))
-    if not all(r["ok"] for r in rows):
+    if args.strict and not all(r["ok"] for r in rows):
         sys.exit(1)
 
 
@@ -113,25 +149,50 @@ def build_parser() -> argparse.ArgumentParser:
 
     m = sub.add_parser("motions", help="import, list, check, export and render motion clips")
     msub = m.add_subparsers(dest="motions_command", required=True)
-    ml = msub.add_parser("list", help="the shipped clips")
+    ml = msub.add_parser("list", help="the dataset's clips, or the clips in files / folders")
+    ml.add_argument("paths", nargs="*", help="clip files or folders (default: the dataset's)")
     ml.add_argument("--json", action="store_true")
     ml.set_defaults(func=_cmd_motions_list)
-    mi = msub.add_parser("import", help="import BVH / AMASS npz files (default: the shipped set)")
-    mi.add_argument("sources", nargs="*", help="files or folders (.bvh, .npz)")
+
+    def source_options(parser):
+        parser.add_argument("--fps", type=float, default=30.0, help="output frame rate")
+        parser.add_argument(
+            "--fps-in", type=float, default=None,
+            help="the source frame rate, for files that store none",
+        )  # fmt: skip
+        parser.add_argument(
+            "--up", choices=["auto", "y", "z"], default="auto",
+            help="the source's up axis (auto: the file's up_axis key, else detected)",
+        )  # fmt: skip
+
+    mi = msub.add_parser(
+        "import", help="import BVH / AMASS npz / SMPL pkl files (default: the shipped set)"
+    )
+    mi.add_argument("sources", nargs="*", help="files or folders (.bvh, .npz, .pkl)")
     mi.add_argument(
         "--out",
         help="output folder (default for the spec's clips: $POLYMIMIC_DATA/clips, else ./clips)",
     )
-    mi.add_argument("--fps", type=float, default=30.0, help="output frame rate")
+    source_options(mi)
+    mi.add_argument(
+        "--licence", help="the sources' licence / attribution, recorded in each clip's meta"
+    )
     mi.set_defaults(func=_cmd_motions_import)
-    me = msub.add_parser("export", help="write a clip as an AMASS-style npz")
+    me = msub.add_parser("export", help="write a clip as an AMASS SMPL-H or SMPL-X npz")
     me.add_argument("clip", help="clip name or .npz path")
-    me.add_argument("--format", choices=["amass"], default="amass")
-    me.add_argument("--out")
+    me.add_argument(
+        "--format", choices=["amass", "amass-smplx"], default="amass",
+        help="amass: SMPL-H <clip>_poses.npz; amass-smplx: SMPL-X stage-ii <clip>_stageii.npz",
+    )  # fmt: skip
+    me.add_argument("--out", help="output file or folder (default: the format's file name)")
     me.set_defaults(func=_cmd_motions_export)
-    mc = msub.add_parser("check", help="measure each shipped clip against its source")
-    mc.add_argument("clips", nargs="*")
+    mc = msub.add_parser(
+        "check", help="plausibility and fidelity of clips: names, clip/source files, folders"
+    )
+    mc.add_argument("targets", nargs="*", help="dataset clip names, files or folders")
     mc.add_argument("--json", action="store_true")
+    mc.add_argument("--strict", action="store_true", help="exit 1 if a clip misses a goal")
+    source_options(mc)
     mc.set_defaults(func=_cmd_motions_check)
     mr = msub.add_parser("render", help="render a clip's kinematic reference to video (headless)")
     mr.add_argument("clip")

@@ -115,13 +115,18 @@ def test_upright_root_orient_gives_identity_root_and_mujoco_tpose(tmp_path):
     np.testing.assert_allclose(clip.qpos[0, :2], trans[0, :2] + PELVIS_TEMPLATE[:2], atol=1e-12)
 
 
-def test_zero_root_orient_lies_down(tmp_path):
-    clip = import_amass(
-        write_smplh(tmp_path / "z.npz", np.zeros((2, 156)), np.zeros((2, 3)), 30), "z"
-    )
+def test_zero_root_orient_lies_down_in_a_z_up_file_and_stands_in_a_y_up_one(tmp_path):
+    path = write_smplh(tmp_path / "z.npz", np.zeros((2, 156)), np.zeros((2, 3)), 30)
     b = humanoid.BODY_INDEX
+    clip = import_amass(path, "z", up="z")
     head_dir = clip.body_pos[0, b["Head"]] - clip.body_pos[0, b["Pelvis"]]
     assert head_dir[1] > 0.5 and abs(head_dir[2]) < 0.1  # SMPL up = world +y
+    assert clip.meta["up_axis"] == {"source_up": "z", "how": "forced with --up"}
+    # the same file read with auto detection: the body stands along source +y, so it is y-up
+    clip = import_amass(path, "z")
+    head_dir = clip.body_pos[0, b["Head"]] - clip.body_pos[0, b["Pelvis"]]
+    assert head_dir[2] > 0.5 and abs(head_dir[1]) < 0.1
+    assert clip.meta["up_axis"]["source_up"] == "y" and clip.meta["up_axis"]["how"] == "detected"
 
 
 def test_random_poses_match_independent_smpl_fk(tmp_path):
@@ -237,13 +242,13 @@ def test_export_of_a_qpos_clip(tmp_path):
     qpos[:, 3:7] = Rotation.from_euler("zx", np.c_[0.7 * t, 0.1 + 0 * t]).as_quat(scalar_first=True)
     rng = np.random.default_rng(5)
     qpos[:, 7:] = 0.5 * np.sin(2 * np.pi * rng.uniform(0.5, 1, 69) * t + rng.uniform(0, 6, 69))
-    for hand in ("L_Hand", "R_Hand"):  # no SMPL-H slot: these do not survive export
-        i = 7 + 3 * (humanoid.BODY_INDEX[hand] - 1)
-        qpos[:, i : i + 3] = 0
     clip = clip_from_qpos("q", qpos, 30.0)
-    again = import_amass(export_amass(clip, tmp_path / "q.npz"), "q")
-    np.testing.assert_allclose(again.body_pos, clip.body_pos, atol=1e-5)
-    np.testing.assert_allclose(again.qpos, clip.qpos, atol=1e-8)
+    hands = [6 + 3 * humanoid.BODY_INDEX[h] - 2 + k for h in ("L_Hand", "R_Hand") for k in range(3)]
+    assert np.abs(clip.qpos[:, hands]).max() > 0.3  # the hand hinges move, and survive export
+    for fmt in ("amass", "amass-smplx"):
+        again = import_amass(export_amass(clip, tmp_path / f"q_{fmt}.npz", fmt), "q")
+        np.testing.assert_allclose(again.body_pos, clip.body_pos, atol=1e-5)
+        np.testing.assert_allclose(again.qpos, clip.qpos, atol=1e-8)
 
 
 # --------------------------------------------------------------------------------------------
@@ -337,3 +342,44 @@ def test_bad_crop(tmp_path, crop, words):
     with pytest.raises(UserError, match=words) as e:
         import_amass(path, "crop", **crop)
     assert str(e.value).startswith(str(path))
+
+
+# --------------------------------------------------------------------------------------------
+# frame-rate keys, --fps-in, shape and licence fields, our hand pose key
+
+
+def test_frame_rate_as_fps_or_given(tmp_path):
+    poses, trans = smooth_poses(20, 60.0, seed=6)
+    np.savez(tmp_path / "fps.npz", poses=poses, trans=trans, fps=np.array(60.0))
+    assert import_amass(tmp_path / "fps.npz", fps=None).fps == 60.0
+    np.savez(tmp_path / "none.npz", poses=poses, trans=trans)
+    with pytest.raises(UserError, match="none.npz: missing frame rate key .*give --fps-in"):
+        import_amass(tmp_path / "none.npz")
+    clip = import_amass(tmp_path / "none.npz", fps=None, fps_in=60.0)
+    assert clip.fps == 60.0 and clip.meta["source_fps"] == 60.0
+    with pytest.raises(UserError, match="the file says 60 fps but --fps-in says 30"):
+        import_amass(tmp_path / "fps.npz", fps_in=30.0)
+    with pytest.raises(UserError, match="--fps-in: the source frame rate must be > 0"):
+        import_amass(tmp_path / "none.npz", fps_in=-1.0)
+
+
+def test_gender_betas_licence_and_hands_recorded(tmp_path):
+    poses, trans = smooth_poses(10, 30.0, seed=7)
+    path = write_smplh(tmp_path / "g.npz", poses, trans, 30.0, license=np.array(b"CC BY 4.0"))
+    clip = import_amass(path)
+    assert clip.meta["gender"] == "female" and clip.meta["betas"] == [0.0] * 16
+    assert clip.meta["licence"] == "CC BY 4.0" and "not applied" in clip.meta["skeleton"]
+    assert "trans + J0" in clip.meta["pelvis_convention"]
+    hands = np.full((10, 6), 0.2)
+    clip = import_amass(write_smplh(tmp_path / "h.npz", poses, trans, 30.0,
+                                    pose_smpl_hands=hands))  # fmt: skip
+    i = 7 + 3 * (humanoid.BODY_INDEX["L_Hand"] - 1)
+    assert np.abs(clip.qpos[:, i : i + 3]).max() > 0.1  # read back onto the hand hinges
+    bad = write_smplh(tmp_path / "b.npz", poses, trans, 30.0, pose_smpl_hands=np.zeros((9, 6)))
+    with pytest.raises(UserError, match="b.npz: pose_smpl_hands has shape"):
+        import_amass(bad)
+    big = write_smplh(tmp_path / "big.npz", poses, trans, 30.0)
+    with np.load(big) as z:
+        arrays = dict(z, betas=np.zeros(100_000))  # larger than a small key may be: not read
+    np.savez(big, **arrays)
+    assert import_amass(big).meta["betas"] is None

@@ -80,6 +80,9 @@ def test_keypoint_error_and_clean_clip(model):
     assert row["kp_head_cm"] == pytest.approx(0.0, abs=1e-6)
     assert row["goals"] == {
         "penetration": True,
+        "floating": True,
+        "support": True,
+        "speed": True,
         "jumps": True,
         "skating": True,
         "keypoints": False,  # hands 6 cm > 5 cm
@@ -96,7 +99,8 @@ def test_penetration_depth(model):
     clip = clip_from_qpos("sunk", qpos, FPS, place_on_floor=False, model=model)
     row = quality.check_clip(clip, None, model)
     assert row["penetration_cm"] == pytest.approx(3.0, abs=1e-6)
-    assert row["goals"] == {"penetration": False, "jumps": True} and not row["ok"]
+    plausible = {"floating": True, "support": True, "speed": True}
+    assert row["goals"] == {"penetration": False, "jumps": True, **plausible} and not row["ok"]
 
 
 def test_largest_joint_jump():

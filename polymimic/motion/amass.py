@@ -1,9 +1,23 @@
 """AMASS npz (SMPL-H or SMPL-X body pose) <-> the one clip format on our SMPL humanoid.
 
 Our humanoid *is* the SMPL neutral mean-shape skeleton, so no IK is needed: each SMPL joint
-rotation becomes the rotation of the MJCF body of the same joint. Betas are ignored (the
-skeleton is the fixed mean shape), as are the 30 SMPL-H finger joints; the two SMPL hand joints
-(L_Hand, R_Hand) are set to zero.
+rotation becomes the rotation of the MJCF body of the same joint. The source's betas and gender
+are recorded in the clip's meta but not applied (the skeleton is the fixed neutral shape), and
+the 30 SMPL-H/SMPL-X finger joints are ignored. SMPL's two hand joints (L_Hand, R_Hand, the
+humanoid's hand hinges) have no slot in SMPL-H or SMPL-X: they are read from SMPL-layout poses
+(72 numbers a frame, as in PHC pickles) and from our own key :data:`HAND_POSE_KEY`, else zero.
+
+Files written (:func:`export_amass`; keys as AMASS, GMR and ProtoMotions read them):
+
+- ``amass`` (SMPL-H, ``<clip>_poses.npz``, the name AMASS's tools glob): ``poses`` (T, 156),
+  ``trans``, ``betas`` (16), ``gender``, ``dmpls`` (T, 8), ``mocap_framerate``;
+- ``amass-smplx`` (SMPL-X as AMASS stage-ii, ``<clip>_stageii.npz``): ``root_orient``,
+  ``pose_body`` (63), ``pose_hand`` (90), ``pose_jaw`` (3), ``pose_eye`` (6), ``poses`` (165:
+  root, body, jaw, eyes, hands), ``trans``, ``betas`` (16), ``gender``, ``mocap_frame_rate``,
+  ``surface_model_type``;
+- both: both frame-rate spellings, zero fingers/jaw/eyes, neutral gender and zero betas (the
+  shape the motion was made on), :data:`HAND_POSE_KEY`, ``up_axis`` ("z"), ``pelvis_convention``
+  and the clip's ``licence`` / ``attribution`` where it has them.
 
 Frames (pinned by tests/test_amass.py):
 
@@ -20,12 +34,17 @@ Frames (pinned by tests/test_amass.py):
   (1, 1, 1)/sqrt(3)`` stands it upright facing +x with an identity root quaternion.
 - SMPL poses its root about the template pelvis joint ``J0`` and then adds ``trans``, so the
   pelvis is at ``trans + J0`` (``J0`` = the neutral template pelvis location, unrotated, in
-  world axes). Import uses that, export writes ``trans = pelvis - J0``; the clip is then put on
+  world axes), as in AMASS and PHC; ProtoMotions and MimicKit put the pelvis at ``trans``.
+  Import uses ``trans + J0``, export writes ``trans = pelvis - J0``; the clip is then put on
   the floor by :func:`polymimic.motion.clip.clip_from_qpos`.
+- A y-up source is turned z-up after reading (:mod:`polymimic.motion.upaxis`).
 """
 
 from __future__ import annotations
 
+import zipfile
+import zlib
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -35,17 +54,30 @@ from polymimic import humanoid
 from polymimic import rotations as rot
 from polymimic.errors import UserError
 from polymimic.motion.clip import Clip, clip_from_qpos
-
-# v_mj = P @ v_smpl: (x_mj, y_mj, z_mj) = (z_smpl, x_smpl, y_smpl).
+from polymimic.motion.upaxis import orient_z_up
 from polymimic.utils import atomic_write
 
+# v_mj = P @ v_smpl: (x_mj, y_mj, z_mj) = (z_smpl, x_smpl, y_smpl).
 P_SMPL_TO_MJ = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
 # The neutral SMPL template pelvis joint J0 (the root "offset" of humanoid.BODIES).
 PELVIS_TEMPLATE = np.array(humanoid.BODIES[0].offset_smpl, dtype=np.float64)
 
 NUM_SMPL_BODY_JOINTS = 22  # root + 21 body joints; 22, 23 are the SMPL hands
 SMPLH_POSE_DIM = 156
-FRAME_RATE_KEYS = ("mocap_framerate", "mocap_frame_rate")
+FRAME_RATE_KEYS = ("mocap_framerate", "mocap_frame_rate", "fps")
+HAND_POSE_KEY = "pose_smpl_hands"  # ours: (T, 6) rotation vectors of SMPL L_Hand, R_Hand
+NUM_BETAS = 16  # AMASS's SMPL-H and SMPL-X files carry 16
+NUM_DMPLS = 8
+EXTRA_KEY_BYTES = 1 << 16  # the most a small key (gender, betas, licence, ...) may store
+LICENCE_KEYS = ("licence", "license", "attribution")  # string keys carried into the clip
+PELVIS_CONVENTION = (
+    "pelvis = trans + J0, J0 = the neutral SMPL template pelvis joint "
+    f"({', '.join(f'{x:.4f}' for x in PELVIS_TEMPLATE)}) m, as in AMASS and PHC; ProtoMotions "
+    "and MimicKit put the pelvis at trans"
+)
+SKELETON_NOTE = "neutral mean-shape SMPL skeleton: the source's betas and gender are not applied"
+# --format -> the file name ending AMASS's tools glob for it
+EXPORT_SUFFIXES = {"amass": "_poses.npz", "amass-smplx": "_stageii.npz"}
 
 # For MJCF body b = 1..23, the index (0..22) of its SMPL joint among the non-root joints.
 _MJ_HINGE_FROM_SMPL = np.array([humanoid.MJCF_TO_SMPL[b] - 1 for b in range(1, 24)])
@@ -57,8 +89,9 @@ def _fail(path, problem: str):
     raise UserError(f"{path}: {problem}")
 
 
-def _read(path: Path):
-    """-> (aa (T, 24, 3) SMPL order local rotation vectors, trans (T, 3), fps, model kind)."""
+def _read(path: Path, fps_in: float | None = None):
+    """-> (aa (T, 24, 3) SMPL order local rotation vectors, trans (T, 3), fps, model kind).
+    ``fps_in``: the source frame rate of a file that stores none."""
     try:
         z = np.load(path, allow_pickle=False)
     except FileNotFoundError:
@@ -103,9 +136,9 @@ def _read(path: Path):
             _fail(path, f"missing key 'trans'; the file has {sorted(keys)}")
         trans = get("trans")
         rate_key = next((k for k in FRAME_RATE_KEYS if k in keys), None)
-        if rate_key is None:
-            _fail(path, "missing frame rate key 'mocap_framerate' (or 'mocap_frame_rate')")
-        rate = get(rate_key)
+        if rate_key is None and fps_in is None:
+            _fail(path, f"missing frame rate key ({', '.join(FRAME_RATE_KEYS)}); give --fps-in")
+        rate = get(rate_key) if rate_key else np.array(float(fps_in))
     if trans.ndim != 2 or trans.shape[1] != 3:
         _fail(path, f"trans has shape {trans.shape}, expected (T, 3)")
     if len(trans) != len(pose):
@@ -193,54 +226,271 @@ def qpos_to_smpl(qpos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return aa.numpy(), qpos[:, :3] - PELVIS_TEMPLATE
 
 
+@dataclass
+class SmplMotion:
+    """An SMPL-family body motion as a file gives it, before it becomes a clip."""
+
+    aa: np.ndarray  # (T, 24, 3) local rotation vectors, SMPL joint order (hands may be zero)
+    trans: np.ndarray  # (T, 3) SMPL trans in the source world: pelvis = trans + J0
+    fps: float  # the source frame rate
+    model: str  # "smplh", "smplx" or "smpl"
+    source: str  # the file it came from
+    gender: str | None = None
+    betas: list[float] | None = None
+    up: str | None = None  # the file's own statement of its up axis, "y" or "z"
+    meta: dict = field(default_factory=dict)  # what else the reader knows (keys, licence)
+
+
+def check_fps_in(fps_in, where="--fps-in") -> float | None:
+    """A source frame rate given by the user: None, or one number > 0."""
+    if fps_in is None:
+        return None
+    fps_in = float(fps_in)
+    if not (np.isfinite(fps_in) and fps_in > 0):
+        raise UserError(f"{where}: the source frame rate must be > 0, got {fps_in}")
+    return fps_in
+
+
+def source_rate(where, stored: float | None, fps_in: float | None) -> float:
+    """The source frame rate: the file's, or --fps-in for a file without one (both: they agree)."""
+    if stored is None:
+        if fps_in is None:
+            raise UserError(f"{where}: the file stores no frame rate; give it with --fps-in")
+        return fps_in
+    if fps_in is not None and abs(stored - fps_in) > 1e-6 * stored:
+        raise UserError(f"{where}: the file says {stored:g} fps but --fps-in says {fps_in:g}")
+    return stored
+
+
+def text_value(value, limit: int = 2000) -> str | None:
+    """A string stored in a file (str, bytes, 0-d str array, number), or None."""
+    if isinstance(value, np.ndarray):
+        if value.size != 1 or value.dtype.kind not in "USifu":
+            return None
+        value = value.reshape(-1)[0]
+    if isinstance(value, (bytes, np.bytes_)):
+        value = value.decode("utf-8", "replace")
+    if isinstance(value, (str, np.str_, int, float, np.integer, np.floating)):
+        return str(value)[:limit]
+    return None
+
+
+def betas_value(value) -> list[float] | None:
+    """Shape coefficients stored in a file (at most 400 finite numbers), or None."""
+    try:
+        b = np.asarray(value, dtype=np.float64).reshape(-1)
+    except (TypeError, ValueError):
+        return None
+    if b.size > 400 or not np.all(np.isfinite(b)):
+        return None
+    return [round(float(x), 6) for x in b]
+
+
+def up_value(value) -> str | None:
+    """An up-axis key's value ("y", "Y_UP", "z-up", ...) -> "y" / "z", or None."""
+    text = (text_value(value) or "").strip().lower()
+    return text[0] if text[:1] in ("y", "z") else None
+
+
+def _read_extras(path: Path, num_frames: int) -> dict:
+    """The small keys of an AMASS-style npz beside its poses: gender, betas, our hand pose,
+    the up axis and licence strings (each missing or unreadable one is left out). A key is
+    read only if its stored size is small (a few KB; the hand pose: its frames' worth)."""
+    extras: dict = {}
+    with np.load(path, allow_pickle=False) as z:
+        keys = set(z.files)
+
+        def get(key, max_bytes=EXTRA_KEY_BYTES):
+            try:
+                if key not in keys or z.zip.getinfo(f"{key}.npy").file_size > max_bytes:
+                    return None
+                return z[key]
+            except (ValueError, KeyError, OSError, EOFError, zipfile.BadZipFile, zlib.error):
+                return None  # an object array (never unpickled) or a damaged member
+
+        extras["gender"] = text_value(get("gender"), 40)
+        extras["betas"] = betas_value(get("betas")) if "betas" in keys else None
+        extras["up"] = up_value(get("up_axis"))
+        if HAND_POSE_KEY in keys:
+            hands = get(HAND_POSE_KEY, EXTRA_KEY_BYTES + num_frames * 6 * 8)
+            hands = np.asarray(hands) if hands is not None else np.zeros(0)
+            if hands.shape != (num_frames, 6) or hands.dtype.kind not in "fiu":
+                _fail(path, f"{HAND_POSE_KEY} has shape {hands.shape}, expected ({num_frames}, 6)")
+            if not np.all(np.isfinite(hands)):
+                _fail(path, f"{HAND_POSE_KEY} holds NaN or inf")
+            extras["hands"] = hands.astype(np.float64).reshape(num_frames, 2, 3)
+        for key in LICENCE_KEYS:
+            text = text_value(get(key))
+            if text:
+                extras["licence" if key == "license" else key] = text
+        if "surface_model_type" in keys:
+            extras["surface_model_type"] = text_value(get("surface_model_type"), 40)
+    return extras
+
+
+def read_amass(path: str | Path, fps_in: float | None = None) -> SmplMotion:
+    """An AMASS SMPL-H or SMPL-X npz (or one in their layouts) as an :class:`SmplMotion`."""
+    path = Path(path)
+    fps_in = check_fps_in(fps_in)
+    aa, trans, stored_fps, kind = _read(path, fps_in)
+    src_fps = source_rate(path, stored_fps, fps_in)
+    extras = _read_extras(path, len(aa))
+    if "hands" in extras:
+        aa[:, NUM_SMPL_BODY_JOINTS:] = extras.pop("hands")
+    meta = {k: v for k, v in extras.items() if k in ("licence", "attribution")}
+    if extras.get("surface_model_type"):
+        meta["surface_model_type"] = extras["surface_model_type"]
+    return SmplMotion(
+        aa, trans, src_fps, kind, str(path), extras.get("gender"), extras.get("betas"),
+        extras.get("up"), meta,
+    )  # fmt: skip
+
+
+def aa_from_pose(where, pose: np.ndarray, name: str) -> np.ndarray:
+    """A flat SMPL-family pose (T, 72 | 66 + more) -> (T, 24, 3) SMPL-order rotation vectors.
+
+    72 numbers a frame is SMPL's own layout, hands included; SMPL-H (156), SMPL-X (165) and any
+    other width of at least 66 give the 22 body joints, hands zero.
+    """
+    pose = np.asarray(pose)
+    if pose.ndim == 3 and pose.shape[2] == 3:
+        pose = pose.reshape(len(pose), -1)
+    if pose.ndim != 2 or pose.shape[1] < 3 * NUM_SMPL_BODY_JOINTS:
+        _fail(where, f"{name} has shape {pose.shape}, expected (T, 72) or (T, 156) axis-angle")
+    if pose.dtype.kind not in "fiu":
+        _fail(where, f"{name} is not numeric (dtype {pose.dtype})")
+    joints = 24 if pose.shape[1] == 72 else NUM_SMPL_BODY_JOINTS
+    aa = np.zeros((len(pose), 24, 3))
+    aa[:, :joints] = pose[:, : 3 * joints].astype(np.float64).reshape(len(pose), joints, 3)
+    return aa
+
+
+def clip_from_smpl(
+    motion: SmplMotion,
+    name: str,
+    fps: float | None = 30.0,
+    start_s: float | None = None,
+    end_s: float | None = None,
+    up: str = "auto",
+) -> Clip:
+    """An :class:`SmplMotion` as a clip on our humanoid: cropped to ``start_s``..``end_s`` (s),
+    resampled at ``fps`` (None: the source rate), turned z-up (``up``: "auto", "y", "z"; see
+    :func:`polymimic.motion.upaxis.orient_z_up`) and put on the floor."""
+    where = motion.source
+    if len(motion.aa) < 2:
+        _fail(where, f"needs at least 2 frames, got {len(motion.aa)}")
+    bad = ~(np.isfinite(motion.aa).all(axis=(1, 2)) & np.isfinite(motion.trans).all(axis=1))
+    if bad.any():
+        frames = np.flatnonzero(bad)
+        _fail(where, f"{len(frames)} frame(s) hold NaN or inf, first at frame {frames[0]}")
+    out_fps = motion.fps if fps is None else float(fps)
+    if not (np.isfinite(out_fps) and out_fps > 0):
+        _fail(where, f"output frame rate must be > 0, got {fps}")
+    times = _sample_times(where, len(motion.aa), motion.fps, out_fps, start_s, end_s)
+    quats, trans = _resample(motion.aa, motion.trans, motion.fps, times)
+    qpos, up_info = orient_z_up(smpl_to_qpos(quats, trans), up, motion.up, where)
+    meta = {
+        "importer": "amass" if motion.model in ("smplh", "smplx") else "smpl",
+        "amass_model": motion.model,
+        "source_fps": motion.fps,
+        "start_s": float(times[0]),
+        "end_s": float(times[-1]),
+        "amass_frame": "z-up world; body frames G_mj = G_smpl P^T, P=(z,x,y)",
+        "up_axis": up_info,
+        "pelvis_convention": PELVIS_CONVENTION,
+        "gender": motion.gender,
+        "betas": motion.betas,
+        "skeleton": SKELETON_NOTE,
+        **motion.meta,
+    }
+    return clip_from_qpos(name, qpos, out_fps, source=where, meta=meta)
+
+
 def import_amass(
     path: str | Path,
     name: str | None = None,
     fps: float | None = 30.0,
     start_s: float | None = None,
     end_s: float | None = None,
+    fps_in: float | None = None,
+    up: str = "auto",
 ) -> Clip:
     """Read an AMASS SMPL-H or SMPL-X npz and return it as a clip on our humanoid.
 
     ``fps`` is the output frame rate (None keeps the source rate); ``start_s``/``end_s`` crop
-    the source timeline (seconds). The clip is shifted so its lowest point touches the floor.
+    the source timeline (seconds); ``fps_in`` is the source rate of a file that stores none;
+    ``up`` the source's up axis ("auto" detects it). The clip's lowest point touches the floor.
     """
     path = Path(path)
-    aa, trans, src_fps, kind = _read(path)
-    out_fps = src_fps if fps is None else float(fps)
-    if not (np.isfinite(out_fps) and out_fps > 0):
-        _fail(path, f"output frame rate must be > 0, got {fps}")
-    times = _sample_times(path, len(aa), src_fps, out_fps, start_s, end_s)
-    quats, trans = _resample(aa, trans, src_fps, times)
-    qpos = smpl_to_qpos(quats, trans)
-    meta = {
-        "importer": "amass",
-        "amass_model": kind,
-        "source_fps": src_fps,
-        "start_s": float(times[0]),
-        "end_s": float(times[-1]),
-        "amass_frame": "z-up world unchanged; body frames G_mj = G_smpl P^T, P=(z,x,y)",
-        "betas": "ignored (neutral mean-shape skeleton)",
-    }
-    return clip_from_qpos(name or path.stem, qpos, out_fps, source=str(path), meta=meta)
+    return clip_from_smpl(read_amass(path, fps_in), name or path.stem, fps, start_s, end_s, up)
 
 
-def export_amass(clip: Clip, path: str | Path) -> Path:
-    """Write a clip as an AMASS-style SMPL-H npz (zero hands, neutral gender, zero betas).
+# --------------------------------------------------------------------------------------------
+# export
 
-    The humanoid's L_Hand/R_Hand hinges have no SMPL-H body-pose slot and are dropped.
-    """
-    path = Path(path)
-    aa, trans = qpos_to_smpl(clip.qpos)
-    poses = np.zeros((clip.num_frames, SMPLH_POSE_DIM))
-    poses[:, : 3 * NUM_SMPL_BODY_JOINTS] = aa[:, :NUM_SMPL_BODY_JOINTS].reshape(clip.num_frames, -1)
+
+def export_filename(clip_name: str, fmt: str = "amass") -> str:
+    """The default file name of an export, one that AMASS's tools glob for the format."""
+    if fmt not in EXPORT_SUFFIXES:
+        raise UserError(f"unknown export format {fmt!r} (known: {', '.join(EXPORT_SUFFIXES)})")
+    return f"{clip_name}{EXPORT_SUFFIXES[fmt]}"
+
+
+def _common_arrays(clip: Clip, aa: np.ndarray) -> dict:
+    T = clip.num_frames
     arrays = {
-        "poses": poses,
-        "trans": trans,
-        "mocap_framerate": np.array(float(clip.fps)),
-        "betas": np.zeros(16),
+        "betas": np.zeros(NUM_BETAS),
         "gender": np.array("neutral"),
+        "mocap_framerate": np.array(float(clip.fps)),
+        "mocap_frame_rate": np.array(float(clip.fps)),
+        HAND_POSE_KEY: aa[:, NUM_SMPL_BODY_JOINTS:].reshape(T, 6),
+        "up_axis": np.array("z"),
+        "pelvis_convention": np.array(PELVIS_CONVENTION),
     }
+    for key in ("licence", "attribution"):
+        if clip.meta.get(key):
+            arrays[key] = np.array(str(clip.meta[key]))
+    return arrays
+
+
+def smplh_arrays(clip: Clip) -> dict[str, np.ndarray]:
+    """The arrays of a clip's AMASS SMPL-H npz (``poses`` etc.; see the module docstring)."""
+    aa, trans = qpos_to_smpl(clip.qpos)
+    T = clip.num_frames
+    poses = np.zeros((T, SMPLH_POSE_DIM))
+    poses[:, : 3 * NUM_SMPL_BODY_JOINTS] = aa[:, :NUM_SMPL_BODY_JOINTS].reshape(T, -1)
+    return {"poses": poses, "trans": trans, "dmpls": np.zeros((T, NUM_DMPLS)),
+            **_common_arrays(clip, aa)}  # fmt: skip
+
+
+def smplx_arrays(clip: Clip) -> dict[str, np.ndarray]:
+    """The arrays of a clip's AMASS stage-ii SMPL-X npz (``root_orient``, ``pose_body``, ...)."""
+    aa, trans = qpos_to_smpl(clip.qpos)
+    T = clip.num_frames
+    parts = {
+        "root_orient": aa[:, 0],
+        "pose_body": aa[:, 1:NUM_SMPL_BODY_JOINTS].reshape(T, 63),
+        "pose_jaw": np.zeros((T, 3)),
+        "pose_eye": np.zeros((T, 6)),
+        "pose_hand": np.zeros((T, 90)),
+    }
+    return {
+        **parts,
+        "poses": np.concatenate(list(parts.values()), axis=1),  # MoSh++'s fullpose order
+        "trans": trans,
+        "surface_model_type": np.array("smplx"),
+        **_common_arrays(clip, aa),
+    }
+
+
+def export_amass(clip: Clip, path: str | Path, fmt: str = "amass") -> Path:
+    """Write a clip as an AMASS SMPL-H (``fmt="amass"``) or stage-ii SMPL-X
+    (``"amass-smplx"``) npz, atomically. Neutral gender, zero betas: the shape it was made on."""
+    builders = {"amass": smplh_arrays, "amass-smplx": smplx_arrays}
+    if fmt not in builders:
+        raise UserError(f"unknown export format {fmt!r} (known: {', '.join(builders)})")
+    path = Path(path)
+    arrays = builders[fmt](clip)
 
     def write(tmp):
         with open(tmp, "wb") as f:

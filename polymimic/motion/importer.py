@@ -1,4 +1,10 @@
-"""Import any supported motion file (BVH, AMASS npz) into the one clip format."""
+"""Import any supported motion file into the one clip format.
+
+Sources: BVH (ACCAD skeleton, retargeted), AMASS-style npz (SMPL-H / SMPL-X) and SMPL motion
+pickles (PHC / SMPLSim, MoSh++: :mod:`polymimic.motion.smpl_pkl`, loaded without running any
+of their code). Every clip records where it came from and under which licence: the source's
+own ``licence`` / ``attribution`` keys, or ``--licence``, else "unknown".
+"""
 
 from __future__ import annotations
 
@@ -6,40 +12,89 @@ from pathlib import Path
 
 from polymimic.dataset import ClipSpec, clips_dir, load_spec
 from polymimic.errors import UserError
-from polymimic.motion.amass import import_amass
+from polymimic.motion.amass import clip_from_smpl, read_amass
 from polymimic.motion.bvh import import_bvh
 from polymimic.motion.clip import Clip, save_clip
+from polymimic.motion.smpl_pkl import read_pkl
+from polymimic.motion.upaxis import UP_CHOICES
 
-SUFFIXES = (".bvh", ".npz")
+SUFFIXES = (".bvh", ".npz", ".pkl")
+UNKNOWN_LICENCE = "unknown (not stated by the source; give it with --licence)"
 
 
-def import_file(
+def _check_up(path: Path, suffix: str, up: str) -> None:
+    if up not in UP_CHOICES:
+        raise UserError(f"--up must be one of {', '.join(UP_CHOICES)}, got {up!r}")
+    if suffix == ".bvh" and up == "z":
+        raise UserError(f"{path}: BVH files are read y-up (the BVH convention); --up z is not "
+                        "supported for .bvh")  # fmt: skip
+
+
+def import_clips(
     path: Path,
     name: str | None = None,
     fps: float = 30.0,
     start_s: float | None = None,
     end_s: float | None = None,
-) -> Clip:
-    """Read one BVH (ACCAD skeleton) or AMASS npz file and return the retargeted clip."""
+    fps_in: float | None = None,
+    up: str = "auto",
+) -> list[Clip]:
+    """Every clip of one motion file (a pickle may hold several; other files hold one).
+
+    ``fps``: the output rate; ``fps_in``: the source rate of a file that stores none; ``up``:
+    the source's up axis ("auto": the file's statement, else detected).
+    """
     path = Path(path)
     if not path.is_file():
         raise UserError(f"{path}: no such file")
-    name = name or path.stem
     suffix = path.suffix.lower()
+    _check_up(path, suffix, up)
     if suffix == ".bvh":
-        return import_bvh(path, name=name, fps=fps, start_s=start_s, end_s=end_s)
-    if suffix == ".npz":
-        return import_amass(path, name=name, fps=fps, start_s=start_s, end_s=end_s)
-    raise UserError(f"{path}: unsupported motion file type '{suffix}' (expected .bvh or .npz)")
+        if fps_in is not None:
+            raise UserError(f"{path}: a BVH file states its frame time; --fps-in is for "
+                            "sources without a rate")  # fmt: skip
+        clips = [import_bvh(path, name=name or path.stem, fps=fps, start_s=start_s, end_s=end_s)]
+    elif suffix in (".npz", ".pkl"):
+        motions = [(path.stem, read_amass(path, fps_in))] if suffix == ".npz" else None
+        motions = motions or read_pkl(path, fps_in)
+        if name is not None and len(motions) > 1:
+            raise UserError(f"{path}: holds {len(motions)} motions; a single name cannot be given")
+        clips = [
+            clip_from_smpl(m, name or key, fps, start_s, end_s, up) for key, m in motions
+        ]  # fmt: skip
+    else:
+        raise UserError(
+            f"{path}: unsupported motion file type '{suffix}' (expected {', '.join(SUFFIXES)})"
+        )
+    return clips
 
 
-def _expand(sources: list[Path]) -> list[Path]:
+def set_licence(clip: Clip, licence: str | None) -> Clip:
+    """Record ``licence`` (given by the user) in the clip's meta; without one, keep what the
+    source carried, else mark it unknown."""
+    if licence:
+        clip.meta["licence"] = licence
+    elif not (clip.meta.get("licence") or clip.meta.get("attribution")):
+        clip.meta["licence"] = UNKNOWN_LICENCE
+    return clip
+
+
+def import_file(path: Path, name: str | None = None, **options) -> Clip:
+    """The one clip of a motion file (see :func:`import_clips` for the options)."""
+    clips = import_clips(path, name, **options)
+    if len(clips) != 1:
+        raise UserError(f"{path}: holds {len(clips)} motions; import it with `motions import`")
+    return clips[0]
+
+
+def expand_sources(sources: list[Path], suffixes=SUFFIXES) -> list[Path]:
+    """Files and folders (searched recursively for the suffixes) -> files, in order."""
     files: list[Path] = []
-    for src in sources:
+    for src in map(Path, sources):
         if src.is_dir():
-            found = sorted(p for p in src.rglob("*") if p.suffix.lower() in SUFFIXES)
+            found = sorted(p for p in src.rglob("*") if p.suffix.lower() in suffixes)
             if not found:
-                raise UserError(f"{src}: folder holds no .bvh or .npz files")
+                raise UserError(f"{src}: folder holds no {', '.join(suffixes)} files")
             files.extend(found)
         elif src.is_file():
             files.append(src)
@@ -48,10 +103,43 @@ def _expand(sources: list[Path]) -> list[Path]:
     return files
 
 
-def import_paths(sources: list[Path], out_dir: Path, fps: float = 30.0) -> list[Path]:
-    """Import files or folders into out_dir/<stem>.npz. All inputs are read before any write."""
-    clips = [import_file(f, fps=fps) for f in _expand(sources)]
-    return [save_clip(c, Path(out_dir) / f"{c.name}.npz") for c in clips]
+def check_out_dir(out_dir: Path, flag: str = "--out") -> Path:
+    """An output folder that can be made: not an existing file, not under one."""
+    out_dir = Path(out_dir)
+    for p in (out_dir, *out_dir.parents):
+        if p.exists():
+            if not p.is_dir():
+                what = "is an existing file" if p == out_dir else f"is under the file {p}"
+                raise UserError(f"{flag} {out_dir}: {what}; give a folder")
+            break
+    return out_dir
+
+
+def import_paths(
+    sources: list[Path],
+    out_dir: Path,
+    fps: float = 30.0,
+    fps_in: float | None = None,
+    up: str = "auto",
+    licence: str | None = None,
+) -> list[Path]:
+    """Import files or folders into out_dir/<name>.npz, each clip with its licence (see
+    :func:`set_licence`). The output folder is checked first, all inputs are read before any
+    write, and two sources that would write the same clip are refused."""
+    out_dir = check_out_dir(out_dir)
+    files = expand_sources(sources)
+    by_name: dict[str, Path] = {}
+    clips = []
+    for f in files:
+        for clip in import_clips(f, fps=fps, fps_in=fps_in, up=up):
+            if clip.name in by_name:
+                raise UserError(
+                    f"name clash: {by_name[clip.name]} and {f} both give the clip "
+                    f"'{clip.name}'; import them separately or rename one"
+                )
+            by_name[clip.name] = f
+            clips.append(set_licence(clip, licence))
+    return [save_clip(c, out_dir / f"{c.name}.npz") for c in clips]
 
 
 def import_spec(spec: ClipSpec, fps: float = 30.0) -> Clip:
@@ -63,7 +151,7 @@ def import_spec(spec: ClipSpec, fps: float = 30.0) -> Clip:
 def import_shipped(out_dir: Path | None = None) -> list[Path]:
     """Import every clip named in the dataset spec into the data folder's clips/ (or out_dir)."""
     specs, attribution = load_spec()
-    out_dir = Path(out_dir) if out_dir else clips_dir()
+    out_dir = check_out_dir(Path(out_dir) if out_dir else clips_dir())
     written = []
     for spec in specs:
         clip = import_spec(spec)

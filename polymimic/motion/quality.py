@@ -1,7 +1,22 @@
-"""Quality figures of retargeted clips, measured against their raw source.
+"""Quality figures of clips: plausible as a motion of our humanoid, and faithful to the source.
 
-For each shipped clip (clips/<name>.npz) the raw BVH named in the dataset spec is read
-again with the same crop and frame rate, levelled and scaled to SMPL size exactly as the
+``polymimic motions check`` takes dataset clip names, clip files, source files (BVH, AMASS
+npz, SMPL pickles: imported in memory first) and folders of them (:func:`check_paths`).
+
+Plausibility (every clip; :data:`PLAUSIBILITY_GOALS`), from the clip alone:
+
+- ``penetration_cm`` (below) and ``float_cm``: the largest height of the clip's lowest
+  geometry point above the floor that lasts :data:`SUSTAIN_S` (a jump's flight does not, a
+  clip read with the wrong up axis climbing into the air does);
+- ``support_m``: the horizontal distance from the pelvis to the nearest body resting on the
+  floor (lowest point within :data:`FLOOR_CONTACT_M`), its largest value lasting
+  :data:`SUSTAIN_S` over the frames with floor contact: is the pelvis over the feet (or over
+  whatever it lies, kneels or sits on);
+- ``max_pelvis_speed_m_s`` / ``max_body_speed_m_s``: the fastest pelvis and any body origin,
+  against the limits of a human body (sprinting pelvis; a throwing hand).
+
+Fidelity (clips whose BVH source is known: the dataset's clips and BVH files): the raw BVH is
+read again with the same crop and frame rate, levelled and scaled to SMPL size exactly as the
 retargeting does (:func:`polymimic.motion.retarget.scale_source`), and compared frame by frame:
 
 - ``penetration_cm``: deepest point of any body geometry below the floor, over all frames;
@@ -26,12 +41,14 @@ from pathlib import Path
 
 import mujoco
 import numpy as np
+from numpy.lib.stride_tricks import sliding_window_view
 
 from polymimic import humanoid
 from polymimic.dataset import clips_dir, load_spec
 from polymimic.errors import UserError
 from polymimic.motion.bvh import load_bvh_motion
 from polymimic.motion.clip import Clip, forward_kinematics, load_clip
+from polymimic.motion.importer import SUFFIXES, expand_sources, import_clips
 from polymimic.motion.retarget import FOOT_POINTS, scale_source
 from polymimic.rotations import quat_angle_between
 
@@ -41,6 +58,14 @@ GOALS = {
     "keypoint_cm": 5.0,  # at most, each of feet, hands, head
     "jump_deg": 30.0,  # at most
 }
+PLAUSIBILITY_GOALS = {
+    "float_cm": 5.0,  # at most, lasting SUSTAIN_S
+    "support_m": 0.6,  # at most, lasting SUSTAIN_S
+    "pelvis_speed_m_s": 10.0,  # at most (a sprinter's pelvis: ~10-12 m/s)
+    "body_speed_m_s": 25.0,  # at most (a thrower's hand: ~20 m/s)
+}
+SUSTAIN_S = 0.5
+FLOOR_CONTACT_M = 0.05
 
 # Keypoint body -> source joint it is measured against.
 KEYPOINT_SOURCE = {
@@ -79,6 +104,34 @@ def max_jump(qpos: np.ndarray) -> tuple[float, str, int]:
     return float(hinge[t_h, j_h]), humanoid.JOINT_NAMES[j_h], int(t_h)
 
 
+def sustained_max(values: np.ndarray, fps: float, seconds: float = SUSTAIN_S) -> float:
+    """The largest value that (T,) values keep for ``seconds``: the max over windows of that
+    length of the window's min. NaN frames are left out; 0 where no window has a value."""
+    width = max(1, min(len(values), int(round(seconds * fps))))
+    windows = sliding_window_view(np.where(np.isnan(values), np.inf, values), width)
+    lows = windows.min(axis=-1)
+    lows = lows[np.isfinite(lows)]
+    return float(lows.max()) if len(lows) else 0.0
+
+
+def plausibility(clip: Clip, lowest: np.ndarray) -> dict:
+    """The plausibility figures of a clip (see the module docstring); ``lowest`` (T, 24) is
+    the lowest point of each body's geometry per frame."""
+    gap = lowest.min(axis=1)
+    resting = lowest < FLOOR_CONTACT_M
+    pelvis = clip.body_pos[:, humanoid.BODY_INDEX["Pelvis"], None, :2]
+    dist = np.linalg.norm(clip.body_pos[..., :2] - pelvis, axis=-1)
+    support = np.where(resting, dist, np.inf).min(axis=1)
+    support[~np.isfinite(support)] = np.nan  # no floor contact: a flight phase
+    speed = np.linalg.norm(clip.body_lin_vel, axis=-1)
+    return {
+        "float_cm": round(sustained_max(gap, clip.fps) * 100, 3),
+        "support_m": round(sustained_max(support, clip.fps), 3),
+        "max_pelvis_speed_m_s": round(float(speed[:, humanoid.BODY_INDEX["Pelvis"]].max()), 3),
+        "max_body_speed_m_s": round(float(speed.max()), 3),
+    }
+
+
 def check_clip(
     clip: Clip,
     scaled=None,
@@ -90,11 +143,20 @@ def check_clip(
     *_, lowest = forward_kinematics(model, clip.qpos)  # (T, 24) lowest z of each body's geom
     row: dict = {"name": clip.name, "frames": clip.num_frames}
     row["penetration_cm"] = round(float(max(0.0, -lowest.min()) * 100), 3)
+    row.update(plausibility(clip, lowest))
     jump, where, t = max_jump(clip.qpos)
     row["max_jump_deg"] = round(jump, 3)
     row["max_jump_at"] = f"{where} frame {t}"
+    up = clip.meta.get("up_axis")
+    if isinstance(up, dict) and "source_up" in up:
+        row["source_up"] = f"{up['source_up']} ({up.get('how', '')})"
+    pg = PLAUSIBILITY_GOALS
     goals = {
         "penetration": row["penetration_cm"] <= GOALS["penetration_cm"],
+        "floating": row["float_cm"] <= pg["float_cm"],
+        "support": row["support_m"] <= pg["support_m"],
+        "speed": row["max_pelvis_speed_m_s"] <= pg["pelvis_speed_m_s"]
+        and row["max_body_speed_m_s"] <= pg["body_speed_m_s"],
         "jumps": row["max_jump_deg"] <= GOALS["jump_deg"],
     }
     if scaled is not None:
@@ -141,12 +203,25 @@ def source_for(spec_source: Path, fps: float, start_s=None, end_s=None):
     return scale_source(motion)
 
 
+def _check_spec(spec, model) -> dict:
+    """The row of one dataset clip: its clip file against its spec's source."""
+    path = clips_dir() / f"{spec.name}.npz"
+    try:
+        clip = load_clip(path)
+        scaled = None
+        if spec.source.suffix.lower() == ".bvh":
+            scaled = source_for(spec.source, clip.fps, spec.start_s, spec.end_s)
+        return check_clip(clip, scaled, model)
+    except UserError as e:
+        return {"name": spec.name, "error": str(e), "ok": False}
+
+
 def check_shipped(names: list[str] | None = None) -> list[dict]:
     """One row per clip of the dataset spec (or the named ones); every row has "ok".
 
     A clip that cannot be checked (not imported, source unreadable, frame count differing from
-    its source) gets a row with "error" and ok False. Sources other than BVH get only the
-    source-free figures (penetration, jumps).
+    its source) gets a row with "error" and ok False. Sources other than BVH get the
+    plausibility and source-free figures only.
     """
 
     specs, _ = load_spec()
@@ -159,21 +234,57 @@ def check_shipped(names: list[str] | None = None) -> list[dict]:
             )
         specs = [s for s in specs if s.name in names]
     model = humanoid.load_model()
+    return [_check_spec(spec, model) for spec in specs]
+
+
+def _is_clip_file(path: Path) -> bool:
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            return "meta_json" in z.files
+    except (ValueError, OSError, EOFError):
+        return False
+
+
+def _check_file(path: Path, model, fps: float, up: str, fps_in) -> list[dict]:
+    """Rows of one file: a clip file as it is, a source file as it imports (with its BVH
+    source's fidelity figures)."""
+    try:
+        if path.suffix.lower() == ".npz" and _is_clip_file(path):
+            rows = [check_clip(load_clip(path), None, model)]
+        else:
+            clips = import_clips(path, fps=fps, fps_in=fps_in, up=up)
+            scaled = source_for(path, fps) if path.suffix.lower() == ".bvh" else None
+            rows = [check_clip(c, scaled, model) for c in clips]
+    except UserError as e:
+        rows = [{"name": path.stem, "error": str(e), "ok": False}]
+    for row in rows:
+        row["path"] = str(path)
+    return rows
+
+
+def check_paths(
+    targets: list[str], fps: float = 30.0, up: str = "auto", fps_in: float | None = None
+) -> list[dict]:
+    """Rows for dataset clip names, clip files, source files (imported in memory at ``fps``
+    with ``up`` / ``fps_in`` as `motions import` would) and folders of them (no targets: the
+    whole dataset). A path that does not exist and is no dataset name is refused."""
+    if not targets:
+        return check_shipped()
+    model = humanoid.load_model()
+    specs = {s.name: s for s in load_spec()[0]}
     rows = []
-    for spec in specs:
-        path = clips_dir() / f"{spec.name}.npz"
-        try:
-            clip = load_clip(path)
-        except UserError as e:
-            rows.append({"name": spec.name, "error": str(e), "ok": False})
+    for target in targets:
+        p = Path(target)
+        if not p.exists() and target in specs:
+            rows.append(_check_spec(specs[target], model))
             continue
-        try:
-            scaled = None
-            if spec.source.suffix.lower() == ".bvh":
-                scaled = source_for(spec.source, clip.fps, spec.start_s, spec.end_s)
-            rows.append(check_clip(clip, scaled, model))
-        except UserError as e:
-            rows.append({"name": spec.name, "error": str(e), "ok": False})
+        if not p.exists():
+            raise UserError(
+                f"{target}: neither a file or folder nor a clip of the dataset spec "
+                f"(known: {', '.join(specs)})"
+            )
+        for f in expand_sources([p], SUFFIXES):
+            rows.extend(_check_file(f, model, fps, up, fps_in))
     return rows
 
 
@@ -181,7 +292,12 @@ _COLUMNS = (
     # header, key, format, goal key (a failing verdict gets a '!')
     ("clip", "name", "{}", None),
     ("frames", "frames", "{}", None),
+    ("src up", "source_up", "{:.1}", None),
     ("pen cm", "penetration_cm", "{:.2f}", "penetration"),
+    ("float cm", "float_cm", "{:.1f}", "floating"),
+    ("support m", "support_m", "{:.2f}", "support"),
+    ("pelvis m/s", "max_pelvis_speed_m_s", "{:.1f}", "speed"),
+    ("body m/s", "max_body_speed_m_s", "{:.1f}", "speed"),
     ("skate cm/s", "skate_cm_s", "{:.2f}", "skating"),
     ("src skate", "source_skate_cm_s", "{:.2f}", None),
     ("plant h cm", "plant_height_cm", "{:.2f}", None),
@@ -218,9 +334,13 @@ def format_table(rows: list[dict]) -> str:
         out.append("  ".join(cells))
         if k == 0:
             out.append("  ".join("-" * w for w in widths))
+    pg = PLAUSIBILITY_GOALS
     goals = (
-        f"goals: penetration <= {GOALS['penetration_cm']:g} cm, skating <= source + "
-        f"{GOALS['skate_excess_cm_s']:g} cm/s, keypoints <= {GOALS['keypoint_cm']:g} cm, "
-        f"jumps <= {GOALS['jump_deg']:g} deg"
+        f"plausibility goals: penetration <= {GOALS['penetration_cm']:g} cm, floating <= "
+        f"{pg['float_cm']:g} cm and pelvis-to-support <= {pg['support_m']:g} m (each lasting "
+        f"{SUSTAIN_S:g} s), pelvis <= {pg['pelvis_speed_m_s']:g} m/s, bodies <= "
+        f"{pg['body_speed_m_s']:g} m/s, jumps <= {GOALS['jump_deg']:g} deg\n"
+        f"fidelity goals (BVH sources): skating <= source + {GOALS['skate_excess_cm_s']:g} "
+        f"cm/s, keypoints <= {GOALS['keypoint_cm']:g} cm"
     )
     return "\n".join(out + [goals] + notes)
