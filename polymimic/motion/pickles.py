@@ -27,6 +27,7 @@ import bz2
 import codecs
 import io
 import lzma
+import math
 import pickle
 import zlib
 from collections import OrderedDict
@@ -133,6 +134,8 @@ class _SafeUnpickler(pickle._Unpickler):  # the pure-Python one: its opcodes can
         raise pickle.UnpicklingError("persistent ids are not supported")
 
     def load_build(self):
+        if len(self.stack) >= 2 and isinstance(self.stack[-2], np.ndarray):
+            _check_array_state(self.stack[-1])
         super().load_build()
         if isinstance(self.stack[-1], _JoblibArray):
             self.stack[-1] = self._read_joblib_array(self.stack[-1].state)
@@ -161,6 +164,24 @@ class _SafeUnpickler(pickle._Unpickler):  # the pure-Python one: its opcodes can
         if order == "F":
             return array.reshape(shape[::-1]).transpose()
         return array.reshape(shape)
+
+
+def _check_array_state(state) -> None:
+    """An ndarray's pickled state (version, shape, dtype, fortran, data) must hold exactly the
+    data its shape claims, before numpy allocates that shape."""
+    if not isinstance(state, tuple) or len(state) not in (4, 5):
+        raise pickle.UnpicklingError("ndarray state is not a 4- or 5-tuple")
+    shape, dtype, data = state[-4], state[-3], state[-1]
+    if not isinstance(dtype, np.dtype) or not isinstance(shape, tuple):
+        raise pickle.UnpicklingError("ndarray state without a dtype and a shape")
+    count = math.prod(int(n) for n in shape)
+    if dtype.hasobject:
+        ok = isinstance(data, list) and len(data) == count
+    else:
+        # str: a Python 2 pickle's data, decoded as latin-1 (one character a byte)
+        ok = isinstance(data, (bytes, bytearray, str)) and len(data) == count * dtype.itemsize
+    if not ok:
+        raise pickle.UnpicklingError(f"ndarray of shape {shape} does not hold its data")
 
 
 def _decompress(path: Path, data: bytes) -> bytes:
