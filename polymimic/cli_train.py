@@ -46,11 +46,40 @@ def _cmd_train_expert(args) -> None:
     print(json.dumps(summary, indent=2))
 
 
+def _perturbed_eval_config(args):
+    """The PerturbedEvalConfig of `eval --trials N [--trial-seed S] [--pushes] [--set ...]`,
+    or None without --trials; refuses bad values in one line."""
+    from polymimic.configs import apply_overrides, merge
+    from polymimic.eval.core import PerturbedEvalConfig
+
+    if args.trials is None:
+        given = {
+            "--trial-seed": args.trial_seed is not None,
+            "--pushes": args.pushes,
+            "--set": bool(args.set),
+        }
+        extra = [flag for flag, on in given.items() if on]
+        if extra:
+            raise UserError(f"{', '.join(extra)} need --trials N (the perturbed evaluation)")
+        return None
+    fields = {"trials": args.trials, "pushes": args.pushes}
+    if args.trial_seed is not None:
+        fields["seed"] = args.trial_seed
+    try:
+        cfg = merge(PerturbedEvalConfig(), fields)
+    except UserError as e:
+        raise UserError(f"--trials/--trial-seed: {e}") from None
+    return apply_overrides(cfg, args.set)
+
+
 def _cmd_eval(args) -> None:
     from polymimic.eval.evaluate import evaluate_checkpoint, format_results
 
     clips = _check_clips(args.clips) if args.clips else None
-    results = evaluate_checkpoint(args.checkpoint, clips=clips, backend=args.backend)
+    perturbed = _perturbed_eval_config(args)
+    results = evaluate_checkpoint(
+        args.checkpoint, clips=clips, backend=args.backend, perturbed=perturbed
+    )
     out = Path(args.out) if args.out else Path(f"{Path(args.checkpoint).stem}.eval")  # in cwd
     from polymimic.eval.evaluate import write_results
 
@@ -328,6 +357,14 @@ def add_commands(sub) -> None:
         choices=["cpu", "warp"],
         help="physics to evaluate on (default: the checkpoint's; cpu runs anywhere)",
     )
+    e.add_argument(
+        "--trials",
+        type=int,
+        help="also run each clip N times under seeded perturbations (robust success)",
+    )
+    e.add_argument("--trial-seed", type=int, help="seed of the trials' perturbations (default 0)")
+    e.add_argument("--pushes", action="store_true", help="push the perturbed trials too")
+    _add_set(e, "of the perturbed evaluation, e.g. --set perturb.height_offset_m=0.005")
     e.set_defaults(func=_cmd_eval)
 
     d = sub.add_parser("demo", help="evaluate the committed unified policy and render each clip")

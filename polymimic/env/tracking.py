@@ -13,6 +13,15 @@ terrain height in z). The offset is added in exactly one place, :meth:`TrackingE
 and removed in exactly one place, :meth:`TrackingEnv._sim_bodies`, which every reward,
 observation and metric reads. On flat ground the offsets change nothing physically.
 
+Reference perturbations (:mod:`polymimic.env.perturb`): each env may track its clip turned by a
+yaw about the vertical axis through the clip's first-frame root xy, shifted in xy and lifted;
+the transformed reference is what every observation, reward and metric sees, and the start
+state is taken from it. The transform is applied in exactly one place,
+:meth:`TrackingEnv._moved`, to every reference state the env queries. Training draws the
+perturbations (and start-state noise and pushes) at every reset from ``config.perturb``; an
+eval-mode env takes each env's from :meth:`TrackingEnv.set_trials` (the evaluator's seeded
+trials) and ignores ``config.perturb``. With none of them, the env runs as it did without them.
+
 No Python loop over envs anywhere in the step path.
 """
 
@@ -20,7 +29,7 @@ from __future__ import annotations
 
 import math
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import torch
 
@@ -28,9 +37,11 @@ from polymimic import humanoid
 from polymimic.configs import Config, from_dict, param, to_dict
 from polymimic.env import metrics as M
 from polymimic.env import observations as O
+from polymimic.env import perturb as P
 from polymimic.env import rewards as R
 from polymimic.env import terminations as T
 from polymimic.errors import UserError
+from polymimic.motion.library import MotionState
 from polymimic.rotations import quat_to_matrix
 from polymimic.sim.base import BACKENDS, SimConfig, make_sim
 
@@ -70,6 +81,8 @@ class TrackingEnvConfig(Config):
     device: str | None = param(None, "warp only: 'cpu' or 'cuda:K' (default cuda:<LOCAL_RANK>)")
     sim: SimConfig = param(factory=SimConfig)
     reward: R.RewardConfig = param(factory=R.RewardConfig)
+    # drawn at every training reset; eval mode ignores it (the evaluator sets each trial's)
+    perturb: P.PerturbationConfig = param(factory=P.PerturbationConfig)
 
     def to_dict(self) -> dict:
         return to_dict(self)
@@ -89,13 +102,17 @@ class BodyState:
     lin_vel: Tensor
     ang_vel: Tensor
 
+    def rows(self, ids: Tensor) -> BodyState:
+        return BodyState(*(getattr(self, f.name)[ids] for f in fields(self)))
+
 
 class TrackingEnv:
     """N humanoids tracking clips of ``library``; torch tensors in, torch tensors out.
 
-    ``eval_mode``: no early termination, every env starts its clip at t = 0, and env i always
-    tracks clip ``eval_clip_ids[i]`` (default i mod num_clips). Clip ends still truncate and
-    auto-reset (to t = 0 of the same clip).
+    ``eval_mode``: no early termination, every env starts its clip at t = 0 (or at control
+    step ``eval_start_steps[i]``, see :meth:`set_trials`), and env i always tracks clip
+    ``eval_clip_ids[i]`` (default i mod num_clips). Clip ends still truncate and auto-reset (to
+    the same start of the same clip, with the same perturbation).
     """
 
     act_dim = humanoid.NUM_DOF
@@ -163,6 +180,15 @@ class TrackingEnv:
         self._grid = self._grid_offsets(n, cfg.spawn_spacing).to(dev)
         self._next_ref_dof_pos = torch.zeros(n, humanoid.NUM_DOF, device=dev)
         self._all = torch.arange(n, device=dev)
+        # perturbations (polymimic.env.perturb), allocated when first used
+        self.eval_start_steps = torch.zeros(n, dtype=torch.long, device=dev)
+        self._trial_perturbation: P.Perturbation | None = None
+        self._ref_transform: P.YawShift | None = None  # None: the library's reference as it is
+        self._clip_origin_xy: Tensor | None = None
+        self._push_steps: Tensor | None = None  # (N, P) long, episode step of each push
+        self._push_vel: Tensor | None = None  # (N, P, 2)
+        # an upper bound of any episode's control steps (what a push schedule covers)
+        self._max_episode_steps = math.ceil(float(self._durations.max()) / self.dt)
         self.obs: Tensor | None = None
         self._stale = False
 
@@ -178,6 +204,30 @@ class TrackingEnv:
             "residual_scale": cfg.residual_scale if cfg.action_mode == "residual" else None,
             "action_clip": cfg.action_clip,
         }
+
+    def set_trials(self, start_steps=None, perturbation: P.Perturbation | None = None) -> None:
+        """Eval mode: env i starts its clip at control step ``start_steps[i]`` (default 0) with
+        row i of ``perturbation`` (None: none), from the next reset on (and at every auto-reset)."""
+        if not self.eval_mode:
+            raise ValueError("set_trials is for an eval-mode env (training draws its own)")
+        n, dev = self.num_envs, self.device
+        steps = torch.zeros(n, dtype=torch.long) if start_steps is None else start_steps
+        steps = torch.as_tensor(steps).reshape(-1).to(dev, torch.long)
+        if steps.shape != (n,):
+            raise UserError(f"start_steps needs {n} entries, got {tuple(steps.shape)}")
+        ends = T.clip_ended(steps * self.dt, self._durations[self.eval_clip_ids], self.dt)
+        if (steps < 0).any() or ends.any():
+            raise UserError("start_steps must be >= 0 and leave at least one step of the clip")
+        if perturbation is not None and perturbation.yaw.shape != (n,):
+            raise UserError(f"perturbation needs {n} rows, got {tuple(perturbation.yaw.shape)}")
+        self.eval_start_steps = steps
+        self._trial_perturbation = None if perturbation is None else perturbation.to(dev)
+        self._ref_transform = self._push_steps = self._push_vel = None
+        self.obs = None  # the next step resets first
+
+    def reference_state(self) -> MotionState:
+        """(N,) the reference of every env now, as the env sees it (perturbations applied)."""
+        return self._moved(self.library.state(self.clip_ids, self.times))
 
     def reset(self, seed: int | None = None) -> Tensor:
         """Reset every env (RSI, or clip starts in eval mode); returns observations (N, D)."""
@@ -211,14 +261,14 @@ class TrackingEnv:
         cfg = self.config
         a = self._check_actions(actions)
         if cfg.drive == "policy":
+            if self._push_steps is not None:
+                self._push()
             diverged = self.sim.step(self._pd_targets(a))
         else:
             diverged = torch.zeros(self.num_envs, dtype=torch.bool, device=self.device)
         self.times += self.dt
         self.episode_step += 1
-        ref, future, time_to = self.library.now_and_future(
-            self.clip_ids, self.times, self._num_query, self.dt
-        )
+        ref, future, time_to = self._query(self.clip_ids, self.times)
         if cfg.drive == "reference":
             self._spawn(self._all, ref.qpos, ref.qvel)
         self._stale = False  # step (or the reference drive's forward) refreshed every env
@@ -285,8 +335,7 @@ class TrackingEnv:
     def gt_err(self) -> Tensor:
         """(N,) gt_err of the simulator now against the reference now (offsets removed)."""
         self.sync_kinematics()
-        ref = self.library.state(self.clip_ids, self.times)
-        return M.gt_err(self._sim_bodies().pos, ref.body_pos)
+        return M.gt_err(self._sim_bodies().pos, self.reference_state().body_pos)
 
     # ---------------------------------------------------------------- spawn offsets
     def _spawn(self, ids: Tensor, qpos: Tensor, qvel: Tensor, forward: bool = True) -> None:
@@ -300,6 +349,54 @@ class TrackingEnv:
         s = self.sim
         return BodyState(s.body_pos - self.spawn_offset[:, None], s.body_quat, s.body_rotmat,
                          s.body_lin_vel, s.body_ang_vel)  # fmt: skip
+
+    # ---------------------------------------------------------------- reference perturbations
+    def _moved(self, state: MotionState, ids: Tensor | None = None) -> MotionState:
+        """THE one place where the reference transform is applied: the library's reference
+        state of all envs (or of envs ``ids``) -> the reference those envs track."""
+        if self._ref_transform is None:
+            return state
+        t = self._ref_transform if ids is None else self._ref_transform.rows(ids)
+        return P.transform_state(state, t)
+
+    def _query(self, clips: Tensor, times: Tensor, ids: Tensor | None = None):
+        """(now, future, time_to) of the references of all envs (or of ``ids``) at ``times``."""
+        ref, future, time_to = self.library.now_and_future(clips, times, self._num_query, self.dt)
+        return self._moved(ref, ids), self._moved(future, ids), time_to
+
+    def _set_perturbation(self, ids: Tensor, clips: Tensor, p: P.Perturbation) -> None:
+        """Envs ``ids`` (tracking ``clips``) take their rows of ``p``: transform and pushes."""
+        dev = self.device
+        if p.moves_reference and self._ref_transform is None:
+            zero = torch.zeros(self.num_envs, device=dev)
+            self._ref_transform = P.yaw_shift(zero, torch.zeros(self.num_envs, 3, device=dev),
+                                              torch.zeros(self.num_envs, 2, device=dev),
+                                              self._ref_dtype)  # fmt: skip
+        if self._ref_transform is not None:
+            if self._clip_origin_xy is None:  # the yaw's pivot: each clip's first root xy
+                every = torch.arange(self.library.num_clips, device=dev)
+                first = self.library.state(every, torch.zeros(len(every), device=dev))
+                self._clip_origin_xy = first.root_pos[:, :2].clone()
+            t = P.yaw_shift(p.yaw, p.offset, self._clip_origin_xy[clips], self._ref_dtype)
+            self._ref_transform.set_rows(ids, t)
+        if p.push_steps is not None:
+            if self._push_steps is None:
+                width = p.push_steps.shape[1]
+                self._push_steps = torch.full((self.num_envs, width), -1, dtype=torch.long,
+                                              device=dev)  # fmt: skip
+                self._push_vel = torch.zeros(self.num_envs, width, 2, dtype=torch.float64,
+                                             device=dev)  # fmt: skip
+            self._push_steps[ids] = p.push_steps
+            self._push_vel[ids] = p.push_vel
+
+    @property
+    def _ref_dtype(self) -> torch.dtype:
+        return getattr(self.library, "dtype", torch.float32)
+
+    def _push(self) -> None:
+        """The pushes due at this step: a kick of each pushed root's horizontal velocity."""
+        dv = P.push_velocity(self._push_steps, self._push_vel, self.episode_step)
+        self.sim.qvel[:, :2] += dv.to(self.sim.qvel.dtype)
 
     @staticmethod
     def _grid_offsets(n: int, spacing: float) -> Tensor:
@@ -353,9 +450,12 @@ class TrackingEnv:
         m = len(ids)
         if m == 0:
             return
+        pert = None
         if self.eval_mode:
             clips = self.eval_clip_ids[ids]
-            times = torch.zeros(m, dtype=torch.float64, device=self.device)
+            times = self.eval_start_steps[ids].to(torch.float64) * self.dt  # 0: the clip start
+            if self._trial_perturbation is not None:
+                pert = self._trial_perturbation.rows(ids)
         else:
             clips, times = self.library.sample(m, generator=self.generator,
                                                start_prob=cfg.start_prob)  # fmt: skip
@@ -364,17 +464,30 @@ class TrackingEnv:
         if cfg.spawn_jitter > 0:
             jitter = torch.rand(m, 2, generator=self.generator, device=self.device)
             offset[:, :2] += (jitter * 2 - 1) * cfg.spawn_jitter
+        if not self.eval_mode and cfg.perturb.active:
+            pert = P.sample(cfg.perturb, m, self.generator, self._max_episode_steps, self.dt)
         self.spawn_offset[ids] = offset
         self.clip_ids[ids] = clips
         self.times[ids] = times
         self.episode_step[ids] = 0
-        ref, future, time_to = self.library.now_and_future(clips, times, self._num_query, self.dt)
-        self._spawn(ids, ref.qpos, ref.qvel, forward=False)
-        self._stale = True
-        # The simulator's kinematics of a state set from the reference equal the reference's
-        # (clips are made by our model's FK), so observe the reference and skip a forward pass.
-        bodies = BodyState(ref.body_pos, ref.body_quat, quat_to_matrix(ref.body_quat),
-                           ref.body_lin_vel, ref.body_ang_vel)  # fmt: skip
+        if pert is not None:
+            self._set_perturbation(ids, clips, pert)
+        ref, future, time_to = self._query(clips, times, ids)
+        qpos, qvel = ref.qpos, ref.qvel
+        noisy = pert is not None and pert.noisy_start
+        if noisy:
+            qpos = torch.cat([qpos[:, :7].double(), qpos[:, 7:].double() + pert.joint_noise], 1)
+            qvel = torch.cat([qvel[:, :6].double(), qvel[:, 6:].double() + pert.joint_vel_noise],
+                             1)  # fmt: skip
+        self._spawn(ids, qpos, qvel, forward=noisy)
+        if noisy:  # a state off the reference: observe the simulator's kinematics
+            bodies = self._sim_bodies().rows(ids)
+        else:
+            self._stale = True
+            # The simulator's kinematics of a state set from the reference equal the reference's
+            # (clips are made by our model's FK), so observe the reference and skip a forward.
+            bodies = BodyState(ref.body_pos, ref.body_quat, quat_to_matrix(ref.body_quat),
+                               ref.body_lin_vel, ref.body_ang_vel)  # fmt: skip
         obs_out[ids] = self._observe(bodies, future, time_to, ids)
 
 

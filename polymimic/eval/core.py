@@ -9,16 +9,29 @@ simulation counts as infinite error).
 
 Several envs may track one clip: trials are batched, and :func:`summarize` reduces them per
 clip. An optional recorder sees every step's state (for videos and the viewer).
+
+The perturbed evaluation (:class:`PerturbedEvalConfig`, ``polymimic eval --trials N``) runs each
+clip N times in one batch: trial k of every clip is perturbed from its own seed (the run's seed
+and k), so a trial's perturbation depends neither on the other clips nor on N. Even trials start
+at the clip's first frame, odd ones (for ``random_start_share`` 0.5) at a random control step;
+each counts its steps to the clip's end. :func:`summarize_trials` reports per clip the robust
+success (the share of trials whose max gt_err stays <= 0.5 m), the mean gt_err over trials and
+the time of the first failure of the trials that failed.
 """
 
 from __future__ import annotations
 
 import copy
+import dataclasses
+import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
+from polymimic.configs import Config, param
+from polymimic.env import perturb as P
 from polymimic.env.metrics import FAIL_THRESHOLD
 
 Tensor = torch.Tensor
@@ -35,9 +48,79 @@ def eval_steps(duration_s, dt: float) -> Tensor:
 
 
 def clip_steps(env) -> Tensor:
-    """(N,) control steps of each env of an eval-mode env: its clip's duration."""
+    """(N,) control steps of each env of an eval-mode env: from its start to its clip's end."""
     durations = env.library.durations.to(env.device)[env.eval_clip_ids]
-    return eval_steps(durations, env.dt)
+    return eval_steps(durations, env.dt) - env.eval_start_steps
+
+
+# The evaluator's perturbations: a real user's data and simulator, not an adversary. Any heading
+# and an xy shift (physically nothing on flat ground), a clip up to 1 cm too high or too low,
+# and a start state a few degrees and a fraction of a rad/s off the reference.
+EVAL_PERTURBATION = P.PerturbationConfig(
+    yaw_deg=180.0,
+    xy_offset_m=1.0,
+    height_offset_m=0.01,
+    joint_noise_rad=0.05,
+    joint_vel_noise=0.5,
+    push_interval_s=2.0,  # only with pushes=True
+    push_velocity_mps=0.5,
+)
+
+
+@dataclass(frozen=True)
+class PerturbedEvalConfig(Config):
+    """The perturbed evaluation: every clip ``trials`` times, trial k perturbed from the seed
+    (``seed``, k) with magnitudes ``perturb`` (its limits are the evaluator's)."""
+
+    trials: int = param(16, "perturbed trials per clip", ge=1)
+    seed: int = param(0, "seed of the trials' perturbations", ge=0)
+    pushes: bool = param(False, "push the trials (perturb.push_interval_s, push_velocity_mps)")
+    random_start_share: float = param(0.5, "share of trials from a random start", ge=0, le=1)
+    start_window: float = param(
+        0.5, "random starts are uniform in the first this share of the clip", gt=0, le=1
+    )
+    perturb: P.PerturbationConfig = param(factory=lambda: EVAL_PERTURBATION)
+
+    @property
+    def magnitudes(self) -> P.PerturbationConfig:
+        """``perturb``, without its pushes unless ``pushes``."""
+        if self.pushes:
+            return self.perturb
+        return dataclasses.replace(self.perturb, push_interval_s=0.0, push_velocity_mps=0.0)
+
+
+def trial_seed(seed: int, trial: int) -> int:
+    """The seed of trial ``trial`` of an evaluation seeded ``seed``."""
+    return int(np.random.SeedSequence([seed, trial]).generate_state(1)[0])
+
+
+def trial_clip_ids(num_clips: int, trials: int) -> Tensor:
+    """(num_clips * trials,) clip of each env of a perturbed evaluation: clip-major."""
+    return torch.arange(num_clips).repeat_interleave(trials)
+
+
+def set_up_trials(env, cfg: PerturbedEvalConfig) -> None:
+    """Give every env of the eval-mode ``env`` its trial's start and perturbation: the j-th env
+    of a clip is trial j of it."""
+    dt, ids = env.dt, env.eval_clip_ids.cpu()
+    full = eval_steps(env.library.durations.cpu(), dt)  # (C,) steps from the first frame
+    trial = torch.zeros_like(ids)
+    for c in ids.unique().tolist():
+        rows = (ids == c).nonzero().flatten()
+        trial[rows] = torch.arange(len(rows))
+    count = int(trial.max()) + 1
+    share = cfg.random_start_share
+    where, parts = [], []
+    for k in range(count):
+        g = torch.Generator().manual_seed(trial_seed(cfg.seed, k))
+        u = float(torch.rand(1, generator=g, dtype=torch.float64))  # its start in the window
+        random_start = math.floor((k + 1) * share) > math.floor(k * share)
+        where.append(u * cfg.start_window if random_start else 0.0)
+        parts.append(P.sample(cfg.magnitudes, 1, g, int(full.max()), dt))
+    frac = torch.tensor(where, dtype=torch.float64)[trial]
+    steps = full[ids]
+    start = torch.minimum(torch.floor(frac * steps).long(), steps - 1)
+    env.set_trials(start, P.Perturbation.cat(parts).rows(trial))
 
 
 @dataclass
@@ -68,6 +151,7 @@ class Trials:
     steps: Tensor  # (N,) long, control steps counted
     gt_err: Tensor  # (N,) float64 m, mean over the steps
     gt_err_max: Tensor  # (N,) float64 m
+    first_failure_s: Tensor  # (N,) float64 s from the start to the first step > 0.5 m (nan: none)
 
     @property
     def failed(self) -> Tensor:
@@ -81,7 +165,7 @@ def _sim_qpos(env) -> Tensor:
 
 
 def _frame(env, step: int, gt_err: Tensor, in_episode: Tensor, diverged: Tensor) -> StepFrame:
-    ref = env.library.state(env.clip_ids, env.times)
+    ref = env.reference_state()
     return StepFrame(
         step,
         env.times.clone(),
@@ -108,6 +192,7 @@ def run_trials(actor, env, steps: Tensor | None = None, recorder: Recorder | Non
         recorder(_frame(env, 0, env.gt_err(), ~none, none))
     err_sum = torch.zeros(n, dtype=torch.float64, device=env.device)
     err_max = torch.zeros(n, dtype=torch.float64, device=env.device)
+    first_failure = torch.full((n,), -1, dtype=torch.long, device=env.device)
     for step in range(int(steps.max())):
         mean, _ = actor.act(obs)
         obs, _, terminated, truncated, info = env.step(mean)
@@ -118,12 +203,16 @@ def run_trials(actor, env, steps: Tensor | None = None, recorder: Recorder | Non
         active = step < steps
         err_sum += torch.where(active, gt, 0.0)
         err_max = torch.where(active, torch.maximum(err_max, gt), err_max)
+        fails_now = active & (gt > FAIL_THRESHOLD) & (first_failure < 0)
+        first_failure = torch.where(fails_now, step + 1, first_failure)
+    failure_s = torch.where(first_failure > 0, first_failure.double() * env.dt, math.nan)
     # the results on the host: one transfer
     return Trials(
         env.eval_clip_ids.cpu(),
         steps.cpu(),
         (err_sum / steps.clamp_min(1)).cpu(),
         err_max.cpu(),
+        failure_s.cpu(),
     )
 
 
@@ -131,10 +220,7 @@ def summarize(trials: Trials, clip_names: Sequence[str]) -> dict:
     """Per clip (over its trials): ``gt_err`` the mean of the trials' means, ``gt_err_max``
     their max, ``success`` no trial failed, ``steps``; overall ``success`` = 1 - the share of
     clips failed, ``gt_err`` the mean over clips, ``failed_clips``."""
-    rows = [(trials.clip_ids == i).nonzero().flatten() for i in range(len(clip_names))]
-    missing = [name for name, r in zip(clip_names, rows, strict=True) if r.numel() == 0]
-    if missing:
-        raise ValueError(f"no trial of clip(s) {missing}")
+    rows = _rows_of_clips(trials, clip_names)
     gt_err = torch.stack([trials.gt_err[r].mean() for r in rows])
     gt_max = torch.stack([trials.gt_err_max[r].max() for r in rows])
     steps = torch.stack([trials.steps[r].max() for r in rows])
@@ -154,6 +240,47 @@ def summarize(trials: Trials, clip_names: Sequence[str]) -> dict:
         "failed_clips": [name for i, name in enumerate(clip_names) if failed[i]],
         "clips": per_clip,
     }
+
+
+def summarize_trials(trials: Trials, clip_names: Sequence[str]) -> dict:
+    """The perturbed evaluation's numbers, per clip and overall: ``robust_success`` (the share
+    of trials with max gt_err <= 0.5 m), ``robust_gt_err`` (the mean of the trials' means; over
+    clips: their mean), ``failed_trials``, ``first_failure_s_mean``/``_min`` (of the failed
+    trials; None if none failed)."""
+
+    def first_failure(t: Tensor) -> dict:
+        t = t[~torch.isnan(t)]
+        return {
+            "first_failure_s_mean": float(t.mean()) if t.numel() else None,
+            "first_failure_s_min": float(t.min()) if t.numel() else None,
+        }
+
+    failed = trials.failed
+    per_clip = {
+        name: {
+            "robust_success": float(1.0 - failed[r].double().mean()),
+            "robust_gt_err": float(trials.gt_err[r].mean()),
+            "trials": int(r.numel()),
+            "failed_trials": int(failed[r].sum()),
+            **first_failure(trials.first_failure_s[r]),
+        }
+        for name, r in zip(clip_names, _rows_of_clips(trials, clip_names), strict=True)
+    }
+    return {
+        "robust_success": float(1.0 - failed.double().mean()),
+        "robust_gt_err": float(np.mean([c["robust_gt_err"] for c in per_clip.values()])),
+        "failed_trials": int(failed.sum()),
+        **first_failure(trials.first_failure_s),
+        "clips": per_clip,
+    }
+
+
+def _rows_of_clips(trials: Trials, clip_names: Sequence[str]) -> list[Tensor]:
+    rows = [(trials.clip_ids == i).nonzero().flatten() for i in range(len(clip_names))]
+    missing = [name for name, r in zip(clip_names, rows, strict=True) if r.numel() == 0]
+    if missing:
+        raise ValueError(f"no trial of clip(s) {missing}")
+    return rows
 
 
 def _on_device(actor, device: torch.device):

@@ -27,6 +27,9 @@ class RunConfig(Config):
     max_iterations: int = param(1000, "stop after this many iterations", ge=1)
     max_minutes: float = param(0.0, "stop after this wall time (0: no limit)", ge=0)
     eval_every: int = param(25, "iterations between evaluations", ge=1)
+    eval_trials: int = param(
+        0, "perturbed trials per clip at each evaluation (0: the nominal rollout only)", ge=0
+    )
     save_every: int = param(25, "iterations between checkpoints", ge=1)
     seed: int = param(0, "seed of the weights, the actions and the environment's resets", ge=0)
     threads: int = param(0, "torch threads (0: leave torch's default)", ge=0)

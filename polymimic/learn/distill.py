@@ -224,7 +224,9 @@ class DistillTrainer(Trainer):
         return {"nll": nll, "action_mse": mse, "lr": lr}
 
     def evaluate(self) -> dict:
-        return evaluate_actor(self.student, env_config_of(self.train_cfg), self.cfg.clips)
+        return evaluate_actor(
+            self.student, env_config_of(self.train_cfg), self.cfg.clips, trials=self.cfg.eval_trials
+        )
 
     def payload(self) -> dict:
         return {

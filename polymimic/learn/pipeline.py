@@ -23,6 +23,7 @@ from pathlib import Path
 from polymimic.configs import Config, apply_overrides, from_dict, merge, param, to_dict
 from polymimic.dataset import PAPER_CLIPS, SHIPPED_EXPERTS
 from polymimic.errors import UserError
+from polymimic.eval.core import PerturbedEvalConfig
 from polymimic.eval.evaluate import evaluate_checkpoint
 from polymimic.learn.config import DISTILL_PRESETS, TRAIN_PRESETS, DistillConfig, TrainConfig
 from polymimic.learn.distill import DistillTrainer
@@ -48,6 +49,9 @@ class PipelinePreset(Config):
     """
 
     clips: tuple[str, ...] = param(PAPER_CLIPS, "the clips of Table 1")
+    eval_trials: int = param(
+        0, "Table 1's perturbed trials per clip (0: the paper's nominal rollout only)", ge=0
+    )
     expert: TrainConfig = param(factory=TrainConfig)
     distill: DistillConfig = param(factory=DistillConfig)
     finetune: TrainConfig = param(factory=TrainConfig)
@@ -130,12 +134,15 @@ def _expert_path(experts_dir: Path, clip: str) -> Path | None:
 
 
 def _eval_row(results: dict) -> dict:
-    return {
+    row = {
         "checkpoint": str(results.get("checkpoint", "")),
         "success": results["success"],
         "gt_err": results["gt_err"],
         "clips": {k: (v["success"], v["gt_err"]) for k, v in results["clips"].items()},
     }
+    if "robust_success" in results:
+        row["robust_success"] = results["robust_success"]
+    return row
 
 
 def _comparable(d):
@@ -320,6 +327,7 @@ def run_pipeline(
     pp = apply_overrides(PIPELINE_PRESETS[preset], overrides)
     out_dir, runs_dir, experts_dir = Path(out_dir), Path(runs_dir), Path(experts_dir)
     t_start = time.perf_counter()
+    perturbed = PerturbedEvalConfig(trials=pp.eval_trials) if pp.eval_trials else None
     rows: dict[str, list[dict]] = {}
     curves: dict[str, dict[str, Path]] = {}
 
@@ -333,7 +341,7 @@ def run_pipeline(
             PPOTrainer(cfg, run, kind="expert", show_progress=show_progress).train()
             path = run / "checkpoints" / "best.pt"
         expert_paths[clip] = path
-        results = evaluate_checkpoint(path, clips=[clip])
+        results = evaluate_checkpoint(path, clips=[clip], perturbed=perturbed)
         row = {**_eval_row(results), "samples": results["samples"]}
         row["best_iteration"] = results["iteration"]
         rows.setdefault(f"Stage 1: Expert {clip}", []).append(row)
@@ -346,7 +354,7 @@ def run_pipeline(
     def add_row(row_name: str, job_name: str, slug: str, curve: str, label: str) -> None:
         run = by_name[job_name].run
         ckpt = release_run(run, out_dir, slug)  # the table is evaluated from the release copy
-        row = _eval_row(evaluate_checkpoint(ckpt))
+        row = _eval_row(evaluate_checkpoint(ckpt, perturbed=perturbed))
         summary = json.loads((run / "summary.json").read_text())
         row.update(
             samples=summary.get("samples"),
@@ -389,6 +397,7 @@ def run_pipeline(
         "seeds": seeds,
         "dagger_ratios": list(dagger_ratios),
         "jobs": jobs,
+        "eval_trials": pp.eval_trials,
         "wall_s": round(wall, 1),
         "train_wall_s": round(
             sum(json.loads((j.run / "summary.json").read_text())["wall_s"] for j in planned), 1
@@ -407,16 +416,20 @@ def _mean_std(values: list[float]) -> str:
 
 def write_table(rows: dict[str, list[dict]], out_dir: Path, info: dict) -> list[Path]:
     clips = info["clips"]
+    trials = info.get("eval_trials", 0)  # > 0: a robust-success column beside the paper's two
+    head = ["Experiment", "Tracking success rate (↑)", "Eval gt_err (↓)"]
+    head += [f"Robust success, {trials} trials per clip (↑)"] if trials else []
     md = [
         "# Table 1: tracking success rate and eval gt_err",
         "",
         f"preset `{info['preset']}`, clips {', '.join(clips)}, seeds {info['seeds']}; stage 2-3 "
         f"training {info['train_wall_s'] / 60:.0f} min in all ({info['jobs']} at a time), this "
         f"command {info['wall_s'] / 60:.0f} min. Each cell: success (gt_err m); mean ± std over "
-        "seeds. Every number is `polymimic eval` of the checkpoint listed below.",
+        "seeds. Every number is `polymimic eval` of the checkpoint listed below"
+        + (f" (robust: `--trials {trials}`)." if trials else "."),
         "",
-        "| Experiment | Tracking success rate (↑) | Eval gt_err (↓) | " + " | ".join(clips) + " |",
-        "|---|---|---|" + "---|" * len(clips),
+        "| " + " | ".join([*head, *clips]) + " |",
+        "|" + "---|" * (len(head) + len(clips)),
     ]
     csv_rows = []
     for name, runs in rows.items():
@@ -431,9 +444,12 @@ def write_table(rows: dict[str, list[dict]], out_dir: Path, info: dict) -> list[
             s = sum(v[0] for v in vals) / len(vals)
             g = sum(v[1] for v in vals) / len(vals)
             cells.append(f"{s:.2f} ({g:.3f})")
-        md.append(f"| {name} | {succ} | {gt} | " + " | ".join(cells) + " |")
+        robust = [_mean_std([r["robust_success"] for r in runs])] if trials else []
+        md.append("| " + " | ".join([name, succ, gt, *robust, *cells]) + " |")
         for i, r in enumerate(runs):
             row = {"experiment": name, "seed": i, "success": r["success"], "gt_err": r["gt_err"]}
+            if trials:
+                row["robust_success"] = r["robust_success"]
             for key in ("checkpoint", "samples", "train_wall_s", "best_iteration"):
                 row[key] = r.get(key, "")
             for c in clips:
@@ -462,6 +478,7 @@ def write_table(rows: dict[str, list[dict]], out_dir: Path, info: dict) -> list[
         "seed",
         "success",
         "gt_err",
+        *(["robust_success"] if trials else []),
         "checkpoint",
         "samples",
         "train_wall_s",

@@ -149,7 +149,9 @@ class PPOTrainer(Trainer):
         return obs, out
 
     def evaluate(self) -> dict:
-        return evaluate_actor(self.actor, env_config_of(self.cfg), self.cfg.clips)
+        return evaluate_actor(
+            self.actor, env_config_of(self.cfg), self.cfg.clips, trials=self.cfg.eval_trials
+        )
 
     def is_best_candidate(self) -> bool:
         # before the first actor update the actor is still the initial policy: not a candidate

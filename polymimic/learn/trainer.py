@@ -318,6 +318,8 @@ class Trainer:
         """Evaluate into row; a candidate that improves (or, final, the first) becomes best."""
         ev = self.evaluate()
         row.update(eval_success=ev["success"], eval_gt_err=round(ev["gt_err"], 5))
+        if "robust_success" in ev:  # the perturbed evaluation (cfg.eval_trials > 0)
+            row["eval_robust_success"] = ev["robust_success"]
         for name, c in ev["clips"].items():
             self.tb.add_scalar(f"eval_clip/{name}_gt_err", c["gt_err"], self.iteration)
         if (final and self.best is None) or (self.is_best_candidate() and improves(ev, self.best)):
@@ -360,6 +362,7 @@ class Trainer:
                 **metrics,
                 "eval_success": "",  # filled on evaluation iterations (fixes the CSV header)
                 "eval_gt_err": "",
+                **({"eval_robust_success": ""} if self.cfg.eval_trials else {}),
             }
             if self.main:
                 if schedule.evaluates(self.iteration):
