@@ -20,6 +20,7 @@ exactly the code (and draws exactly the random numbers) it ran before they exist
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -95,24 +96,19 @@ class Perturbation:
     moves_reference: bool  # whether any row's yaw or offset may be nonzero
     noisy_start: bool  # whether the start state differs from the (transformed) reference
 
-    def rows(self, ids: Tensor) -> Perturbation:
-        def pick(t):
-            return None if t is None else t[ids]
+    def _map(self, fn) -> Perturbation:
+        """The same perturbation with ``fn`` applied to each of its tensors."""
+        names = ("yaw", "offset", "joint_noise", "joint_vel_noise", "push_steps", "push_vel")
+        values = {k: getattr(self, k) for k in names}
+        return dataclasses.replace(
+            self, **{k: None if v is None else fn(v) for k, v in values.items()}
+        )
 
-        return Perturbation(
-            self.yaw[ids], self.offset[ids], self.joint_noise[ids], self.joint_vel_noise[ids],
-            pick(self.push_steps), pick(self.push_vel), self.moves_reference, self.noisy_start,
-        )  # fmt: skip
+    def rows(self, ids: Tensor) -> Perturbation:
+        return self._map(lambda t: t[ids])
 
     def to(self, device) -> Perturbation:
-        def move(t):
-            return None if t is None else t.to(device)
-
-        return Perturbation(
-            self.yaw.to(device), self.offset.to(device), self.joint_noise.to(device),
-            self.joint_vel_noise.to(device), move(self.push_steps), move(self.push_vel),
-            self.moves_reference, self.noisy_start,
-        )  # fmt: skip
+        return self._map(lambda t: t.to(device))
 
     @staticmethod
     def cat(parts: list[Perturbation]) -> Perturbation:
@@ -121,8 +117,8 @@ class Perturbation:
         steps = vel = None
         if with_pushes:
             width = max(p.push_steps.shape[1] for p in with_pushes)
-            steps = torch.cat([_pad_pushes(p, width)[0] for p in parts])
-            vel = torch.cat([_pad_pushes(p, width)[1] for p in parts])
+            steps = torch.cat([padded_pushes(p, width)[0] for p in parts])
+            vel = torch.cat([padded_pushes(p, width)[1] for p in parts])
         return Perturbation(
             torch.cat([p.yaw for p in parts]), torch.cat([p.offset for p in parts]),
             torch.cat([p.joint_noise for p in parts]),
@@ -131,7 +127,8 @@ class Perturbation:
         )  # fmt: skip
 
 
-def _pad_pushes(p: Perturbation, width: int) -> tuple[Tensor, Tensor]:
+def padded_pushes(p: Perturbation, width: int) -> tuple[Tensor, Tensor]:
+    """``p``'s push schedule as ``width`` columns, (M, width) steps (-1: none) and velocities."""
     m = p.yaw.shape[0]
     steps = torch.full((m, width), -1, dtype=torch.long, device=p.yaw.device)  # -1: never
     vel = torch.zeros(m, width, 2, dtype=torch.float64, device=p.yaw.device)

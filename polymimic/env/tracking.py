@@ -366,12 +366,11 @@ class TrackingEnv:
 
     def _set_perturbation(self, ids: Tensor, clips: Tensor, p: P.Perturbation) -> None:
         """Envs ``ids`` (tracking ``clips``) take their rows of ``p``: transform and pushes."""
-        dev = self.device
+        n, dev = self.num_envs, self.device
         if p.moves_reference and self._ref_transform is None:
-            zero = torch.zeros(self.num_envs, device=dev)
-            self._ref_transform = P.yaw_shift(zero, torch.zeros(self.num_envs, 3, device=dev),
-                                              torch.zeros(self.num_envs, 2, device=dev),
-                                              self._ref_dtype)  # fmt: skip
+            none = P.zeros(n, dev)
+            pivot = torch.zeros(n, 2, device=dev)
+            self._ref_transform = P.yaw_shift(none.yaw, none.offset, pivot, self._ref_dtype)
         if self._ref_transform is not None:
             if self._clip_origin_xy is None:  # the yaw's pivot: each clip's first root xy
                 every = torch.arange(self.library.num_clips, device=dev)
@@ -381,11 +380,9 @@ class TrackingEnv:
             self._ref_transform.set_rows(ids, t)
         if p.push_steps is not None:
             if self._push_steps is None:
-                width = p.push_steps.shape[1]
-                self._push_steps = torch.full((self.num_envs, width), -1, dtype=torch.long,
-                                              device=dev)  # fmt: skip
-                self._push_vel = torch.zeros(self.num_envs, width, 2, dtype=torch.float64,
-                                             device=dev)  # fmt: skip
+                self._push_steps, self._push_vel = P.padded_pushes(
+                    P.zeros(n, dev), p.push_steps.shape[1]
+                )
             self._push_steps[ids] = p.push_steps
             self._push_vel[ids] = p.push_vel
 
@@ -476,9 +473,9 @@ class TrackingEnv:
         qpos, qvel = ref.qpos, ref.qvel
         noisy = pert is not None and pert.noisy_start
         if noisy:
-            qpos = torch.cat([qpos[:, :7].double(), qpos[:, 7:].double() + pert.joint_noise], 1)
-            qvel = torch.cat([qvel[:, :6].double(), qvel[:, 6:].double() + pert.joint_vel_noise],
-                             1)  # fmt: skip
+            qpos, qvel = qpos.double().clone(), qvel.double().clone()
+            qpos[:, 7:] += pert.joint_noise
+            qvel[:, 6:] += pert.joint_vel_noise
         self._spawn(ids, qpos, qvel, forward=noisy)
         if noisy:  # a state off the reference: observe the simulator's kinematics
             bodies = self._sim_bodies().rows(ids)
