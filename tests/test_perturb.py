@@ -233,9 +233,14 @@ def test_trainer_row_and_table_gain_robust_success(tmp_path):
     from polymimic.learn.config import make_config
     from polymimic.learn.train import PPOTrainer
 
-    cfg = make_config("tiny", clips=("skip_to_stand",), max_iterations=1, eval_trials=1)
+    perturb = {"yaw_deg": 180, "height_offset_m": 0.01, "joint_noise_rad": 0.05,
+               "push_interval_s": 0.2, "push_velocity_mps": 0.5}  # fmt: skip
+    cfg = make_config("tiny", clips=("skip_to_stand",), max_iterations=1, eval_trials=1,
+                      env={"perturb": perturb})  # fmt: skip
     run = tmp_path / "run"
-    PPOTrainer(cfg, run, show_progress=False).train()
+    trainer = PPOTrainer(cfg, run, show_progress=False)
+    trainer.train()  # training draws them at every reset: turned, noisy, pushed
+    assert trainer.env._ref_transform is not None and trainer.env._push_steps is not None
     with open(run / "metrics.csv") as f:
         row = next(csv.DictReader(f))
     assert 0.0 <= float(row["eval_robust_success"]) <= 1.0
