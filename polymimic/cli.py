@@ -4,10 +4,13 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 
 from polymimic.errors import UserError
+
+DEBUG_FLAG = "--debug"
 
 
 def _cmd_humanoid(args) -> None:
@@ -104,6 +107,11 @@ def _cmd_env_check(args) -> None:
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="polymimic", description=__doc__)
+    p.add_argument(
+        DEBUG_FLAG,
+        action="store_true",
+        help="on any error show Python's traceback (may be given anywhere on the line)",
+    )
     sub = p.add_subparsers(dest="command", required=True)
 
     h = sub.add_parser("humanoid", help="write the SMPL humanoid MJCF")
@@ -159,17 +167,42 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _one_line(text: str) -> str:
+    return " ".join(str(text).split())
+
+
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
+    """Run one command. Exit codes: 0 done, 2 a UserError (one line), 1 an internal error (one
+    line; ``--debug`` shows its traceback), 130 interrupted."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    debug = DEBUG_FLAG in argv
+    if debug:  # the hint says "rerun with --debug": accept it after the command too
+        argv = [DEBUG_FLAG] + [a for a in argv if a != DEBUG_FLAG]
     try:
+        args = build_parser().parse_args(argv)
         args.func(args)
-    except UserError as e:
-        print(f"polymimic: error: {e}", file=sys.stderr)
-        return 2
+        sys.stdout.flush()  # a closed pipe shows here, not in the interpreter's exit
+    except BrokenPipeError:  # e.g. `polymimic motions list | head -1`: the reader is gone
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 141  # what the shell reports for a process ended by SIGPIPE
     except KeyboardInterrupt:
         print("polymimic: interrupted", file=sys.stderr)
         return 130
+    except UserError as e:
+        if debug:
+            raise
+        print(f"polymimic: error: {_one_line(e)}", file=sys.stderr)
+        return 2
+    except Exception as e:
+        if debug:
+            raise
+        detail = f": {_one_line(e)}" if str(e).strip() else ""
+        print(
+            f"polymimic: internal error: {type(e).__name__}{detail} "
+            f"(rerun with {DEBUG_FLAG} for the traceback)",
+            file=sys.stderr,
+        )
+        return 1
     return 0
 
 

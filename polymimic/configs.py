@@ -21,6 +21,8 @@ import ast
 import dataclasses
 import functools
 import math
+import operator
+import sys
 import types
 import typing
 from dataclasses import MISSING, fields, is_dataclass
@@ -225,8 +227,9 @@ def _coerce(value, hint, where: str):
         if isinstance(value, _Raw):
             value = _number(value, where, hint)
         if isinstance(value, int | float) and not isinstance(value, bool):
-            if math.isnan(value):
-                raise UserError(f"{where}: expected a number, got nan")
+            beyond = isinstance(value, int) and abs(value) > sys.float_info.max
+            if beyond or not math.isfinite(value):
+                raise UserError(f"{where}: expected a number, got {str(value)[:24]} (finite only)")
             return float(value)
         raise _type_error(where, hint, value)
     if hint is str:
@@ -259,6 +262,8 @@ def _literal(text: str, where: str, example: str):
 
 
 def _number(text: str, where: str, hint):
+    if not text.isascii():  # float() also reads other scripts' digits, e.g. '５' as 5
+        raise UserError(f"{where}: expected {_type_name(hint)}, got '{text}'")
     try:
         return int(text) if hint is int and text.lstrip("+-").isdigit() else float(text)
     except ValueError:
@@ -280,11 +285,12 @@ def _check_range(value, f, hint, where: str) -> None:
             f"{where}: {value!r} is not allowed ({_type_name(hint)}, one of "
             f"{', '.join(map(repr, choices))})"
         )
-    tests = {"gt": float.__gt__, "ge": float.__ge__, "lt": float.__lt__, "le": float.__le__}
-    bounds = [(tests[k], float(m[k])) for k in tests if m.get(k) is not None]
+    # operator's comparisons are exact for ints beyond float range too
+    tests = {"gt": operator.gt, "ge": operator.ge, "lt": operator.lt, "le": operator.le}
+    bounds = [(tests[k], m[k]) for k in tests if m.get(k) is not None]
     values = value if isinstance(value, tuple) else (value,)
     for v in values:
-        if not all(test(float(v), b) for test, b in bounds):
+        if not all(test(v, b) for test, b in bounds):
             raise UserError(
                 f"{where}: {value!r} is out of range ({_type_name(hint)} {_range_text(f)})"
             )

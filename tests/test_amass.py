@@ -2,6 +2,11 @@
 
 from __future__ import annotations
 
+import io
+import time
+import tracemalloc
+import zipfile
+
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
@@ -270,10 +275,22 @@ GOOD = dict(poses=np.zeros((5, 156)), trans=np.zeros((5, 3)), mocap_framerate=np
         (dict(trans=np.zeros((5, 2))), "trans has shape"),
         (dict(trans=np.zeros((4, 3))), "frames but trans has 4"),
         (dict(poses=np.zeros((1, 156)), trans=np.zeros((1, 3))), "at least 2 frames"),
-        (dict(mocap_framerate=np.array(0.0)), "must be one number > 0"),
-        (dict(mocap_framerate=np.array(-120.0)), "must be one number > 0"),
-        (dict(mocap_framerate=np.array([30.0, 60.0])), "must be one number > 0"),
-        (dict(mocap_framerate=np.array("fast")), "must be one number > 0"),
+        (dict(mocap_framerate=np.array(0.0)), "must be 1 to 1000 Hz, got 0"),
+        (dict(mocap_framerate=np.array(-120.0)), "must be 1 to 1000 Hz"),
+        (dict(mocap_framerate=np.array(1e-3)), "must be 1 to 1000 Hz, got 0.001"),
+        (dict(mocap_framerate=np.array(1e-300)), "must be 1 to 1000 Hz"),
+        (dict(mocap_framerate=np.array(1e5)), "must be 1 to 1000 Hz"),
+        (dict(mocap_framerate=np.array(np.nan)), "must be 1 to 1000 Hz, got nan"),
+        (dict(mocap_framerate=np.array([30.0, 60.0])), "must be one number"),
+        (dict(mocap_framerate=np.array("fast")), "must be one number"),
+        (dict(mocap_framerate=np.array(True)), "must be one number"),
+        (dict(trans=np.full((5, 3), 1e6)), r"trans is 1e\+06 m from the origin .*more than 1 km"),
+        (dict(trans=np.full((5, 3), -1e300)), "more than 1 km"),
+        (dict(poses=np.full((5, 156), 1e300)), "is not a pose"),
+        (dict(poses=np.zeros((5, 156), complex)), "dtype complex128"),
+        (dict(poses=np.zeros((5, 156)).astype(str)), "dtype <U32"),
+        (dict(poses=np.zeros((5, 156), bool)), "dtype bool"),
+        (dict(poses=np.zeros((5, 156)).astype(object)), "pickles are never loaded"),
     ],
 )
 def test_bad_files_raise_user_error(tmp_path, change, words):
@@ -322,6 +339,58 @@ def test_unreadable_and_missing_files(tmp_path):
         import_amass(single)
 
 
+def _damage(data: bytes, name: str) -> bytes:
+    """A damaged copy of an uncompressed npz: cut, or one bit flipped in a member's header,
+    in its .npy header or in its data."""
+    first_data = 30 + len("poses.npy") + 128 + 64  # local header + name + .npy header, then data
+    flip = {"zip_header": 1, "npy_header": 30 + len("poses.npy") + 20, "data": first_data}
+    if name in flip:
+        buf = bytearray(data)
+        buf[flip[name]] ^= 0x10
+        return bytes(buf)
+    return {"half": data[: len(data) // 2], "tail": data[:-10], "head": data[:100]}[name]
+
+
+@pytest.mark.parametrize("damage", ["half", "tail", "head", "zip_header", "npy_header", "data"])
+def test_damaged_archive_gives_one_line(tmp_path, damage):
+    good = write_smplh(tmp_path / "good.npz", *smooth_poses(10, 30.0), 30.0).read_bytes()
+    path = tmp_path / "bad.npz"
+    path.write_bytes(_damage(good, damage))
+    with pytest.raises(UserError) as e:
+        import_amass(path)
+    msg = str(e.value)
+    assert msg.startswith(f"{path}: ") and "\n" not in msg, msg
+
+
+def _npy(shape: tuple, payload: bytes) -> bytes:
+    """A .npy file whose header declares ``shape`` (float64) over ``payload``."""
+    buf = io.BytesIO()
+    np.lib.format.write_array_header_1_0(
+        buf, {"descr": "<f8", "fortran_order": False, "shape": shape}
+    )
+    return buf.getvalue() + payload
+
+
+@pytest.mark.parametrize("shape", [(10**12, 156), (10**9,), (2**62, 2**62), (-5, 156)])
+def test_declared_sizes_are_checked_before_reading(tmp_path, shape):
+    """A 16 KB file whose poses header claims up to 10^12 frames fails at once, allocating
+    nothing of that size."""
+    poses, trans = smooth_poses(12, 30.0)
+    path = tmp_path / "liar.npz"
+    with zipfile.ZipFile(path, "w") as zf:
+        zf.writestr("poses.npy", _npy(shape, poses.tobytes()))
+        zf.writestr("trans.npy", _npy(trans.shape, trans.tobytes()))
+        zf.writestr("mocap_framerate.npy", _npy((), np.float64(30).tobytes()))
+    tracemalloc.start()
+    t0 = time.perf_counter()
+    with pytest.raises(UserError, match=r"poses' declares shape .* but the file holds 14976 bytes"):
+        import_amass(path)
+    seconds = time.perf_counter() - t0
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    assert seconds < 1.0 and peak < 2**20, (seconds, peak)
+
+
 @pytest.mark.parametrize(
     "crop, words",
     [
@@ -329,7 +398,8 @@ def test_unreadable_and_missing_files(tmp_path):
         (dict(end_s=5.0), "beyond the motion's end"),
         (dict(start_s=0.1, end_s=0.1), "empty crop"),
         (dict(start_s=0.1, end_s=0.11), "fewer than 2 frames"),
-        (dict(fps=0.0), "output frame rate must be > 0"),
+        (dict(fps=0.0), "output frame rate must be 1 to 1000 Hz"),
+        (dict(fps=1e5), "output frame rate must be 1 to 1000 Hz"),
     ],
 )
 def test_bad_crop(tmp_path, crop, words):

@@ -1,12 +1,16 @@
 """BVH parser, forward kinematics, axis conversion, crop/resample and bad-input handling."""
 
+import time
+import tracemalloc
+
 import numpy as np
 import pytest
+import torch
 
 from polymimic.dataset import SHIPPED_DATA
 from polymimic.errors import UserError
 from polymimic.motion.bvh import crop_resample, parse_bvh_text, read_bvh, to_motion
-from polymimic.motion.importer import import_paths
+from polymimic.motion.importer import import_file, import_paths
 
 RAW = SHIPPED_DATA / "raw" / "accad_female1"
 
@@ -153,6 +157,23 @@ BAD_CASES = {
     "bad_offset": (SMALL.replace("OFFSET 10 0 0", "OFFSET 10 x 0"), "malformed number 'x'"),
     "cut_hierarchy": ("\n".join(SMALL.splitlines()[:8]), "missing MOTION"),
     "not_accad": (SMALL, "not the ACCAD skeleton"),
+    # declared sizes, odd digits and absurd numbers: each refused before it is used
+    "huge_frames": (SMALL.replace("Frames: 3", "Frames: 1000000000000"), "only 3 frame lines"),
+    "many_digit_frames": (SMALL.replace("Frames: 3", "Frames: 1" + "0" * 5000), "frame count"),
+    "odd_digit_frames": (SMALL.replace("Frames: 3", "Frames: ³"), "malformed frame count '³'"),
+    "odd_digit_channels": (SMALL.replace("CHANNELS 3 X", "CHANNELS ٣ X"), "count '٣'"),
+    "odd_digit_value": (SMALL.replace("1 2 3 0", "1 2 ٣ 0"), "malformed number '٣'"),
+    "huge_channel_count": (SMALL.replace("CHANNELS 3 X", "CHANNELS 1000000000 X"), "0 to 6"),
+    "twice_channel": (
+        SMALL.replace("Xrotation Yrotation Zrotation", "Xrotation Xrotation Zrotation"),
+        "'Xrotation' appears twice",
+    ),  # fmt: skip
+    "tiny_frame_time": (SMALL.replace("Frame Time: 0.5", "Frame Time: 1e-9"), "[0.0001, 1] s"),
+    "huge_frame_time": (SMALL.replace("Frame Time: 0.5", "Frame Time: 1e9"), "[0.0001, 1] s"),
+    "huge_root_offset": (SMALL.replace("OFFSET 50 60 70", "OFFSET 1e8 60 70"), "more than 1 km"),
+    "huge_translation": (SMALL.replace("1 2 3 0", "1e8 2 3 0"), "translation of frame 0"),
+    "huge_rotation": (SMALL.replace("0 0 0 0 0 90", "0 0 0 0 0 1e300"), "rotation of frame 1"),
+    "end_site_joint": (SMALL.replace("OFFSET 5 0 0", "OFFSET 5 0 0\nJOINT X"), "only an OFFSET"),
 }
 
 
@@ -184,3 +205,57 @@ def test_nothing_written_when_any_input_is_bad(tmp_path):
     with pytest.raises(UserError, match="b_bad.bvh: NaN"):
         import_paths([src], out)
     assert not out.exists() or not any(out.iterdir())
+
+
+def _nested(depth: int) -> str:
+    joints = "".join(f"JOINT J{i}\n{{\nOFFSET 0 1 0\n" for i in range(depth)) + "}\n" * depth
+    return SMALL.replace("  JOINT Chest", joints + "  JOINT Chest")
+
+
+def test_deep_hierarchy_gives_one_line():
+    parse_bvh_text(_nested(150))  # deeper than any real skeleton, still read
+    with pytest.raises(UserError, match="nested more than 200 deep"):
+        parse_bvh_text(_nested(5000), "deep.bvh")
+
+
+def test_huge_declared_frame_count_fails_fast_in_bounded_memory(tmp_path):
+    """A 1 KB file claiming 10^12 frames: refused in milliseconds, allocating kilobytes."""
+    path = tmp_path / "liar.bvh"
+    path.write_text(SMALL.replace("Frames: 3", "Frames: 1000000000000"))
+    assert path.stat().st_size < 1024
+    tracemalloc.start()
+    t0 = time.perf_counter()
+    with pytest.raises(UserError, match="Frames says 1000000000000 but only 3"):
+        read_bvh(path)
+    seconds = time.perf_counter() - t0
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    assert seconds < 0.5 and peak < 2**20, (seconds, peak)
+
+
+def test_byte_order_mark_and_crlf_are_read(tmp_path):
+    path = tmp_path / "windows.bvh"
+    path.write_bytes(b"\xef\xbb\xbf" + SMALL.replace("\n", "\r\n").encode())
+    np.testing.assert_array_equal(read_bvh(path).values, parse_bvh_text(SMALL).values)
+
+
+def test_output_rate_is_bounded():
+    motion = to_motion(parse_bvh_text(LINEAR, "linear.bvh"))
+    for fps in (0.0, 1e5, float("nan")):
+        with pytest.raises(UserError, match="linear.bvh: output frame rate must be 1 to 1000 Hz"):
+            crop_resample(motion, fps=fps)
+
+
+def test_numerical_failure_of_the_fit_gives_one_line(tmp_path, monkeypatch):
+    lines = (RAW / "Female1_A01_Stand.bvh").read_text().splitlines()
+    m = lines.index("MOTION")
+    src = tmp_path / "stand.bvh"
+    src.write_text("\n".join(lines[: m + 1] + ["Frames: 4", lines[m + 2]] + lines[m + 3 : m + 7]))
+
+    def not_positive_definite(*args, **kwargs):
+        raise torch.linalg.LinAlgError("linalg.cholesky: The factorization could not be completed")
+
+    monkeypatch.setattr(torch.linalg, "cholesky", not_positive_definite)
+    with pytest.raises(UserError, match="retarget fit failed numerically") as e:
+        import_file(src)
+    assert str(e.value).startswith(f"{src}: ") and "\n" not in str(e.value)

@@ -91,7 +91,7 @@ def _rewrite(src, dst, meta=None, drop=(), **arrays):
         (lambda s, d: _rewrite(s, d, meta={"body_names": ["x"]}), "another humanoid"),
         (lambda s, d: _rewrite(s, d, qvel=np.zeros((40, 74))), "qvel has shape"),
         (lambda s, d: _rewrite(s, d, body_pos=np.zeros((39, 24, 3))), "body_pos has shape"),
-        (lambda s, d: _rewrite(s, d, meta={"fps": -1.0}), "frame rate must be > 0"),
+        (lambda s, d: _rewrite(s, d, meta={"fps": -1.0}), "frame rate must be 1 to 1000 Hz"),
         (
             lambda s, d: _rewrite(s, d, qpos=np.full((40, humanoid.NQ), np.nan)),
             "qpos holds NaN",

@@ -34,7 +34,8 @@ import torch
 from polymimic import humanoid
 from polymimic import rotations as rot
 from polymimic.errors import UserError
-from polymimic.motion.clip import Clip, clip_from_qpos
+from polymimic.motion.clip import MAX_FRAMES, MAX_POSITION_M, Clip, check_fps, clip_from_qpos
+from polymimic.motion.npz import NpzArchive, one_line
 
 # v_mj = P @ v_smpl: (x_mj, y_mj, z_mj) = (z_smpl, x_smpl, y_smpl).
 from polymimic.utils import atomic_write
@@ -46,6 +47,8 @@ PELVIS_TEMPLATE = np.array(humanoid.BODIES[0].offset_smpl, dtype=np.float64)
 NUM_SMPL_BODY_JOINTS = 22  # root + 21 body joints; 22, 23 are the SMPL hands
 SMPLH_POSE_DIM = 156
 FRAME_RATE_KEYS = ("mocap_framerate", "mocap_frame_rate")
+MAX_ROTATION_RAD = 1000.0  # |axis-angle component|; recordings stay within a few turns
+_NUMERIC = "iuf"  # dtype kinds accepted for poses, translations and frame rates
 
 # For MJCF body b = 1..23, the index (0..22) of its SMPL joint among the non-root joints.
 _MJ_HINGE_FROM_SMPL = np.array([humanoid.MJCF_TO_SMPL[b] - 1 for b in range(1, 24)])
@@ -59,22 +62,11 @@ def _fail(path, problem: str):
 
 def _read(path: Path):
     """-> (aa (T, 24, 3) SMPL order local rotation vectors, trans (T, 3), fps, model kind)."""
-    try:
-        z = np.load(path, allow_pickle=False)
-    except FileNotFoundError:
-        _fail(path, "no such file")
-    except (ValueError, OSError, EOFError) as e:
-        _fail(path, f"not a readable npz file ({e})")
-    if not hasattr(z, "files"):
-        _fail(path, "not an npz archive (a single .npy array?)")
-    with z:
-        keys = set(z.files)
+    with NpzArchive(path) as z:
+        keys = set(z.keys)
 
         def get(key):
-            try:
-                return np.asarray(z[key])
-            except ValueError as e:  # object arrays need pickle, which we never allow
-                _fail(path, f"key '{key}' cannot be read ({e})")
+            return z.array(key, kinds=_NUMERIC)
 
         if "root_orient" in keys and "pose_body" in keys:
             kind = "smplx"
@@ -97,39 +89,51 @@ def _read(path: Path):
             _fail(
                 path,
                 "missing pose keys: expected 'poses' (SMPL-H) or 'root_orient' + 'pose_body' "
-                f"(SMPL-X); the file has {sorted(keys)}",
+                f"(SMPL-X); the file has {z.describe_keys()}",
             )
         if "trans" not in keys:
-            _fail(path, f"missing key 'trans'; the file has {sorted(keys)}")
+            _fail(path, f"missing key 'trans'; the file has {z.describe_keys()}")
         trans = get("trans")
         rate_key = next((k for k in FRAME_RATE_KEYS if k in keys), None)
         if rate_key is None:
             _fail(path, "missing frame rate key 'mocap_framerate' (or 'mocap_frame_rate')")
-        rate = get(rate_key)
+        rate = z.array(rate_key)
     if trans.ndim != 2 or trans.shape[1] != 3:
         _fail(path, f"trans has shape {trans.shape}, expected (T, 3)")
     if len(trans) != len(pose):
         _fail(path, f"{pose_key} has {len(pose)} frames but trans has {len(trans)}")
     if len(pose) < 2:
         _fail(path, f"needs at least 2 frames, got {len(pose)}")
-    try:
-        fps = float(rate.reshape(-1)[0]) if rate.size == 1 else None
-    except (TypeError, ValueError):
-        fps = None
-    if fps is None or not np.isfinite(fps) or fps <= 0:
-        _fail(path, f"{rate_key} must be one number > 0, got {rate!r}")
-    try:
-        pose = pose[:, : 3 * NUM_SMPL_BODY_JOINTS].astype(np.float64)
-        trans = trans.astype(np.float64)
-    except (TypeError, ValueError) as e:
-        _fail(path, f"pose or trans is not numeric ({e})")
+    fps = _source_rate(path, rate_key, rate)
+    pose = pose[:, : 3 * NUM_SMPL_BODY_JOINTS].astype(np.float64)
+    trans = trans.astype(np.float64)
     bad = ~(np.isfinite(pose).all(axis=1) & np.isfinite(trans).all(axis=1))
     if bad.any():
         frames = np.flatnonzero(bad)
         _fail(path, f"{len(frames)} frame(s) hold NaN or inf, first at frame {frames[0]}")
+    _check_ranges(path, pose, trans)
     aa = np.zeros((len(pose), 24, 3))
     aa[:, :NUM_SMPL_BODY_JOINTS] = pose.reshape(len(pose), NUM_SMPL_BODY_JOINTS, 3)
     return aa, trans, fps, kind
+
+
+def _source_rate(path, key: str, rate: np.ndarray) -> float:
+    """The file's frame rate: one real number in clip.py's [MIN_FPS, MAX_FPS] Hz."""
+    if rate.size != 1 or rate.dtype.kind not in _NUMERIC:
+        _fail(path, f"{key} must be one number, got {one_line(repr(rate), 60)}")
+    return check_fps(float(rate.reshape(-1)[0]), str(path), key)
+
+
+def _check_ranges(path, pose: np.ndarray, trans: np.ndarray) -> None:
+    """Refuse translations beyond 1 km and rotation vectors no recording holds."""
+    far = np.abs(trans).max(axis=1)
+    if (far > MAX_POSITION_M).any():
+        t = int(np.argmax(far))
+        _fail(path, f"trans is {far[t]:.4g} m from the origin at frame {t} (more than 1 km)")
+    angle = np.abs(pose).max(axis=1)
+    if (angle > MAX_ROTATION_RAD).any():
+        t = int(np.argmax(angle))
+        _fail(path, f"a rotation of {angle[t]:.4g} rad at frame {t} is not a pose")
 
 
 def _sample_times(path, num_frames: int, src_fps: float, fps: float, start_s, end_s):
@@ -148,6 +152,8 @@ def _sample_times(path, num_frames: int, src_fps: float, fps: float, start_s, en
     count = int(np.floor((end - start) * fps + 1e-6)) + 1
     if count < 2:
         _fail(path, f"crop {start}..{end} s holds fewer than 2 frames at {fps} fps")
+    if count > MAX_FRAMES:
+        _fail(path, f"{count} frames at {fps:g} fps is more than a clip holds ({MAX_FRAMES})")
     return start + np.arange(count) / fps
 
 
@@ -207,9 +213,7 @@ def import_amass(
     """
     path = Path(path)
     aa, trans, src_fps, kind = _read(path)
-    out_fps = src_fps if fps is None else float(fps)
-    if not (np.isfinite(out_fps) and out_fps > 0):
-        _fail(path, f"output frame rate must be > 0, got {fps}")
+    out_fps = check_fps(src_fps if fps is None else fps, str(path), "output frame rate")
     times = _sample_times(path, len(aa), src_fps, out_fps, start_s, end_s)
     quats, trans = _resample(aa, trans, src_fps, times)
     qpos = smpl_to_qpos(quats, trans)

@@ -28,7 +28,7 @@ import numpy as np
 import torch
 
 from polymimic.errors import UserError
-from polymimic.motion.clip import clip_from_qpos
+from polymimic.motion.clip import MAX_FRAMES, MAX_POSITION_M, check_fps, clip_from_qpos
 from polymimic.motion.retarget import retarget
 from polymimic.rotations import axis_rotation, matrix_to_quat, quat_slerp, quat_to_matrix
 
@@ -38,7 +38,18 @@ CM = 0.01
 FPS_TOLERANCE = 1e-3  # relative; Frame Time 0.0333333 counts as 30 fps
 _ROT_CHANNELS = {"Xrotation": 0, "Yrotation": 1, "Zrotation": 2}
 _POS_CHANNELS = {"Xposition": 0, "Yposition": 1, "Zposition": 2}
-_NUMBER = re.compile(r"^[+-]?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?$|^[+-]?(nan|inf|infinity)$", re.I)
+# ASCII only: Python's float() also reads other scripts' digits ('٣', '５') and underscores
+_NUMBER = re.compile(
+    r"[+-]?([0-9]+\.?[0-9]*|\.[0-9]+)([eE][+-]?[0-9]+)?|[+-]?(nan|inf|infinity)", re.I
+)
+_COUNT = re.compile(r"[0-9]{1,18}")  # at most 18 digits: int() stays cheap
+# Limits on what a file may declare (ACCAD files: 27 joints, 6 deep, a few thousand frames)
+MAX_FILE_BYTES = 256 * 2**20
+MAX_JOINTS = 1000
+MAX_DEPTH = 200
+MAX_FRAME_JOINTS = 5_000_000  # frames x joints: the (F, J, 3, 3) rotations take 360 MB
+FRAME_TIME_S = (1e-4, 1.0)  # 10 kHz to 1 Hz
+MAX_ANGLE_DEG = 1e5  # a rotation channel beyond 100,000 degrees is damage, not a recording
 
 
 @dataclass
@@ -106,6 +117,14 @@ class BvhMotion:
 
 # --------------------------------------------------------------------------------------------
 # Parsing
+#
+# Every count the file declares is checked against what the file holds, and against the limits
+# below, before anything is allocated from it; the hierarchy is read without recursion.
+
+
+def _show(tok: str, limit: int = 40) -> str:
+    """A token as quoted in an error message: at most ``limit`` characters."""
+    return tok if len(tok) <= limit else tok[: limit - 3] + "..."
 
 
 class _Tokens:
@@ -133,20 +152,20 @@ class _Tokens:
         self.i += 1
         return tok
 
-    def expect(self, word: str) -> None:
+    def expect(self, word: str, context: str = "") -> None:
         lineno = self.line()
         tok = self.next(f"'{word}'")
         if tok != word:
-            self.fail(f"expected '{word}', found '{tok}'", lineno)
+            self.fail(f"expected '{word}'{context}, found '{_show(tok)}'", lineno)
 
     def number(self, what: str) -> float:
         lineno = self.line()
         tok = self.next(what)
-        if not _NUMBER.match(tok):
-            self.fail(f"malformed number '{tok}' for {what}", lineno)
+        if not _NUMBER.fullmatch(tok):
+            self.fail(f"malformed number '{_show(tok)}' for {what}", lineno)
         value = float(tok)
         if not math.isfinite(value):
-            self.fail(f"NaN or infinite value '{tok}' for {what}", lineno)
+            self.fail(f"NaN or infinite value '{_show(tok)}' for {what}", lineno)
         return value
 
 
@@ -157,43 +176,66 @@ class _Joints:
     offsets: list[list[float]]
     channels: list[list[str]]
 
+    def add(self, tk: _Tokens, name: str, parent: int) -> int:
+        """Read a joint's '{ OFFSET x y z' and append it; -> its index."""
+        lineno = tk.line()
+        if len(self.names) >= MAX_JOINTS:
+            tk.fail(f"more than {MAX_JOINTS} joints", lineno)
+        if name in self.names:
+            tk.fail(f"joint name '{_show(name)}' appears twice", lineno)
+        self.names.append(name)
+        self.parents.append(parent)
+        self.channels.append([])
+        tk.expect("{", f" after joint '{_show(name)}'")
+        tk.expect("OFFSET", f" in joint '{_show(name)}'")
+        self.offsets.append([tk.number(f"OFFSET of '{_show(name)}'") for _ in range(3)])
+        return len(self.names) - 1
 
-def _parse_joint(tk: _Tokens, skel: _Joints, name: str, parent: int) -> None:
-    idx = len(skel.names)
-    if name in skel.names:
-        tk.fail(f"joint name '{name}' appears twice", tk.line())
-    skel.names.append(name)
-    skel.parents.append(parent)
-    skel.channels.append([])
-    tk.expect("{")
-    tk.expect("OFFSET")
-    skel.offsets.append([tk.number(f"OFFSET of '{name}'") for _ in range(3)])
-    while True:
+
+def _read_channels(tk: _Tokens, name: str, lineno: int | None) -> list[str]:
+    count_tok = tk.next("channel count")
+    if not _COUNT.fullmatch(count_tok) or int(count_tok) > 6:
+        tk.fail(f"channel count '{_show(count_tok)}' of joint '{name}' is not 0 to 6", lineno)
+    channels: list[str] = []
+    for _ in range(int(count_tok)):
+        ch = tk.next(f"a channel name of joint '{name}'")
+        if ch not in _ROT_CHANNELS and ch not in _POS_CHANNELS:
+            tk.fail(f"unknown channel '{_show(ch)}' in joint '{name}'", lineno)
+        if ch in channels:
+            tk.fail(f"channel '{ch}' appears twice in joint '{name}'", lineno)
+        channels.append(ch)
+    return channels
+
+
+def _parse_hierarchy(tk: _Tokens) -> _Joints:
+    """ROOT and its joints, read with an explicit stack of the joints still open."""
+    joints = _Joints(names=[], parents=[], offsets=[], channels=[])
+    tk.expect("ROOT")
+    open_joints = [joints.add(tk, tk.next("root joint name"), -1)]
+    while open_joints:
+        idx = open_joints[-1]
+        name = _show(joints.names[idx])
         lineno = tk.line()
         tok = tk.next(f"'}}' closing joint '{name}'")
         if tok == "}":
-            return
-        if tok == "CHANNELS":
-            if skel.channels[idx]:
+            open_joints.pop()
+        elif tok == "CHANNELS":
+            if joints.channels[idx]:
                 tk.fail(f"joint '{name}' has two CHANNELS lines", lineno)
-            count_tok = tk.next("channel count")
-            if not count_tok.isdigit():
-                tk.fail(f"malformed channel count '{count_tok}' for joint '{name}'", lineno)
-            for _ in range(int(count_tok)):
-                ch = tk.next(f"a channel name of joint '{name}'")
-                if ch not in _ROT_CHANNELS and ch not in _POS_CHANNELS:
-                    tk.fail(f"unknown channel '{ch}' in joint '{name}'", lineno)
-                skel.channels[idx].append(ch)
+            joints.channels[idx] = _read_channels(tk, name, lineno)
         elif tok == "JOINT":
-            _parse_joint(tk, skel, tk.next("joint name"), idx)
+            if len(open_joints) >= MAX_DEPTH:
+                tk.fail(f"joints nested more than {MAX_DEPTH} deep", lineno)
+            open_joints.append(joints.add(tk, tk.next("joint name"), idx))
         elif tok == "End":
             tk.expect("Site")
-            end = f"{name}_End"
-            _parse_joint(tk, skel, end, idx)
-            if skel.channels[skel.names.index(end)]:
-                tk.fail(f"End Site of '{name}' must not have channels", lineno)
+            joints.add(tk, f"{joints.names[idx]}_End", idx)
+            lineno = tk.line()
+            if tk.next(f"'}}' closing the End Site of '{name}'") != "}":
+                tk.fail(f"End Site of '{name}' must hold only an OFFSET (no channels)", lineno)
         else:
-            tk.fail(f"unexpected '{tok}' in joint '{name}'", lineno)
+            tk.fail(f"unexpected '{_show(tok)}' in joint '{name}'", lineno)
+    return joints
 
 
 def parse_bvh_text(text: str, path: str | Path = "<string>") -> BvhFile:
@@ -208,60 +250,95 @@ def parse_bvh_text(text: str, path: str | Path = "<string>") -> BvhFile:
     if tk.peek() != "HIERARCHY":
         tk.fail("missing HIERARCHY section at the start of the file")
     tk.next("HIERARCHY")
-    tk.expect("ROOT")
-    joints = _Joints(names=[], parents=[], offsets=[], channels=[])
-    _parse_joint(tk, joints, tk.next("root joint name"), -1)
+    joints = _parse_hierarchy(tk)
     if tk.peek() is not None:
-        tk.fail(f"unexpected '{tk.peek()}' after the hierarchy (only one ROOT is supported)")
+        tk.fail(
+            f"unexpected '{_show(tk.peek())}' after the hierarchy (only one ROOT is supported)",
+            tk.line(),
+        )
     skel = BvhSkeleton(
         names=joints.names,
         parents=np.asarray(joints.parents, dtype=np.int64),
         offsets=np.asarray(joints.offsets, dtype=np.float64),
         channels=joints.channels,
     )
-
     rest = [(i + 1, ln.strip()) for i, ln in enumerate(lines) if i > m_line and ln.strip()]
+    dt = _frame_time(path, rest)
+    n_frames = _frame_count(path, rest, len(skel.names))
+    values = _frame_values(path, rest[2:], n_frames, skel.num_channels)
+    return BvhFile(path=path, skeleton=skel, frame_time=dt, values=values)
+
+
+def _frame_count(path: Path, rest: list[tuple[int, str]], num_joints: int) -> int:
+    """The 'Frames:' count, checked against the frame lines that follow and MAX_FRAME_JOINTS."""
     frames = _header_value(path, rest, 0, "Frames:")
-    frame_time = _header_value(path, rest, 1, "Frame Time:")
-    if not frames.isdigit():
-        raise UserError(f"{path}: malformed frame count '{frames}' (line {rest[0][0]})")
+    if not _COUNT.fullmatch(frames):
+        raise UserError(f"{path}: malformed frame count '{_show(frames)}' (line {rest[0][0]})")
     n_frames = int(frames)
     if n_frames == 0:
         raise UserError(f"{path}: the file has zero frames")
-    if not _NUMBER.match(frame_time):
-        raise UserError(f"{path}: malformed Frame Time '{frame_time}' (line {rest[1][0]})")
+    n_lines = len(rest) - 2
+    if n_lines < n_frames:
+        raise UserError(
+            f"{path}: truncated file: Frames says {n_frames} but only {n_lines} frame lines follow"
+        )
+    if n_lines > n_frames:
+        raise UserError(
+            f"{path}: Frames says {n_frames} but {n_lines} frame lines follow "
+            f"(line {rest[2 + n_frames][0]} is extra)"
+        )
+    if n_frames * num_joints > MAX_FRAME_JOINTS:
+        raise UserError(
+            f"{path}: {n_frames} frames of {num_joints} joints is more than this reader takes "
+            f"({MAX_FRAME_JOINTS} joint poses); crop the file first"
+        )
+    return n_frames
+
+
+def _frame_time(path: Path, rest: list[tuple[int, str]]) -> float:
+    frame_time = _header_value(path, rest, 1, "Frame Time:")
+    if not _NUMBER.fullmatch(frame_time):
+        raise UserError(f"{path}: malformed Frame Time '{_show(frame_time)}' (line {rest[1][0]})")
     dt = float(frame_time)
+    low, high = FRAME_TIME_S
     if not (math.isfinite(dt) and dt > 0):
-        raise UserError(f"{path}: Frame Time must be > 0, got {frame_time}")
-    n_ch = skel.num_channels
-    data = rest[2:]
+        raise UserError(f"{path}: Frame Time must be > 0, got {_show(frame_time)}")
+    if not low <= dt <= high:
+        raise UserError(
+            f"{path}: Frame Time {dt:g} s is outside [{low:g}, {high:g}] s (line {rest[1][0]})"
+        )
+    return dt
+
+
+def _frame_values(path: Path, data: list[tuple[int, str]], n_frames: int, n_ch: int) -> np.ndarray:
+    """(F, C) channel values of the frame lines, allocated only once the lines can hold them."""
+    # F lines of C values need F * (2C - 1) characters: with fewer, some line is short
+    if sum(len(line) for _, line in data) < n_frames * (2 * n_ch - 1):
+        for f, (lineno, line) in enumerate(data):
+            _frame_tokens(path, f, lineno, line, n_ch)
     values = np.zeros((n_frames, n_ch))
-    if len(data) < n_frames:
-        raise UserError(
-            f"{path}: truncated file: Frames says {n_frames} but only {len(data)} frame lines "
-            "follow"
-        )
-    if len(data) > n_frames:
-        raise UserError(
-            f"{path}: Frames says {n_frames} but {len(data)} frame lines follow "
-            f"(line {data[n_frames][0]} is extra)"
-        )
     for f, (lineno, line) in enumerate(data):
-        toks = line.split()
-        if len(toks) != n_ch:
-            hint = "fewer" if len(toks) < n_ch else "more"
-            hint += " values" + ("; the file may be truncated" if len(toks) < n_ch else "")
-            raise UserError(
-                f"{path}: frame {f} has {len(toks)} values for {n_ch} channels (line {lineno}): "
-                f"{hint}"
-            )
-        for c, tok in enumerate(toks):
-            if not _NUMBER.match(tok):
-                raise UserError(f"{path}: malformed number '{tok}' in frame {f} (line {lineno})")
-            values[f, c] = float(tok)
+        toks = _frame_tokens(path, f, lineno, line, n_ch)
+        for tok in toks:
+            if not _NUMBER.fullmatch(tok):
+                raise UserError(
+                    f"{path}: malformed number '{_show(tok)}' in frame {f} (line {lineno})"
+                )
+        values[f] = np.array(toks, dtype=np.float64)
         if not np.all(np.isfinite(values[f])):
             raise UserError(f"{path}: NaN or infinite value in frame {f} (line {lineno})")
-    return BvhFile(path=path, skeleton=skel, frame_time=dt, values=values)
+    return values
+
+
+def _frame_tokens(path: Path, f: int, lineno: int, line: str, n_ch: int) -> list[str]:
+    toks = line.split()
+    if len(toks) != n_ch:
+        hint = "fewer" if len(toks) < n_ch else "more"
+        hint += " values" + ("; the file may be truncated" if len(toks) < n_ch else "")
+        raise UserError(
+            f"{path}: frame {f} has {len(toks)} values for {n_ch} channels (line {lineno}): {hint}"
+        )
+    return toks
 
 
 def _header_value(path: Path, rest: list[tuple[int, str]], i: int, key: str) -> str:
@@ -270,7 +347,7 @@ def _header_value(path: Path, rest: list[tuple[int, str]], i: int, key: str) -> 
     lineno, line = rest[i]
     if not line.startswith(key):
         raise UserError(
-            f"{path}: expected '{key}' after MOTION, found '{line[:40]}' (line {lineno})"
+            f"{path}: expected '{key}' after MOTION, found '{_show(line)}' (line {lineno})"
         )
     return line[len(key) :].strip()
 
@@ -278,7 +355,10 @@ def _header_value(path: Path, rest: list[tuple[int, str]], i: int, key: str) -> 
 def read_bvh(path: str | Path) -> BvhFile:
     path = Path(path)
     try:
-        text = path.read_text(encoding="utf-8", errors="strict")
+        size = path.stat().st_size
+        if size > MAX_FILE_BYTES:
+            raise UserError(f"{path}: {size} bytes is more than a BVH file this reader takes")
+        text = path.read_text(encoding="utf-8-sig", errors="strict")  # -sig: a BOM is skipped
     except FileNotFoundError:
         raise UserError(f"{path}: no such file") from None
     except UnicodeDecodeError:
@@ -292,9 +372,37 @@ def read_bvh(path: str | Path) -> BvhFile:
 # Channels -> local transforms in MuJoCo frame
 
 
+def _check_ranges(bvh: BvhFile, unit_scale: float) -> None:
+    """Refuse offsets and translations beyond 1 km and rotations beyond MAX_ANGLE_DEG."""
+    skel = bvh.skeleton
+    damaged = "wrong units or a damaged file"
+    far = np.abs(skel.offsets).max(axis=1) * unit_scale
+    if (far > MAX_POSITION_M).any():
+        j = int(np.argmax(far))
+        raise UserError(
+            f"{bvh.path}: the OFFSET of '{_show(skel.names[j])}' is {far[j]:.4g} m (more than "
+            f"1 km): {damaged}"
+        )
+    is_pos = np.array([ch in _POS_CHANNELS for chans in skel.channels for ch in chans], bool)
+    pos = np.abs(bvh.values[:, is_pos]).max(axis=1, initial=0.0) * unit_scale
+    if (pos > MAX_POSITION_M).any():
+        f = int(np.argmax(pos))
+        raise UserError(
+            f"{bvh.path}: a translation of frame {f} is {pos[f]:.4g} m (more than 1 km): {damaged}"
+        )
+    angle = np.abs(bvh.values[:, ~is_pos]).max(axis=1, initial=0.0)
+    if (angle > MAX_ANGLE_DEG).any():
+        f = int(np.argmax(angle))
+        raise UserError(
+            f"{bvh.path}: a rotation of frame {f} is {angle[f]:.4g} degrees (more than "
+            f"{MAX_ANGLE_DEG:g}): {damaged}"
+        )
+
+
 def to_motion(bvh: BvhFile, unit_scale: float = CM) -> BvhMotion:
     """Local rotations/translations per frame, converted to MuJoCo z-up metres."""
     skel = bvh.skeleton
+    _check_ranges(bvh, unit_scale)
     F, J = bvh.values.shape[0], len(skel.names)
     rot_file = np.broadcast_to(np.eye(3), (F, J, 3, 3)).copy()
     pos_file = np.broadcast_to(skel.offsets, (F, J, 3)).copy()
@@ -340,8 +448,10 @@ def crop_resample(
     otherwise local rotations are slerped and translations lerped between source frames.
     """
     where = motion.path
-    if not (np.isfinite(fps) and fps > 0):
-        raise UserError(f"{where}: output frame rate must be > 0, got {fps}")
+    fps = check_fps(fps, str(where), "output frame rate")
+    for t in (start_s, end_s):
+        if t is not None and not (isinstance(t, int | float) and math.isfinite(t)):
+            raise UserError(f"{where}: crop times must be finite numbers, got {t!r}")
     if motion.num_frames < 2:
         raise UserError(f"{where}: the file has {motion.num_frames} frame; a clip needs 2 or more")
     same_rate = abs(fps - motion.fps) <= FPS_TOLERANCE * fps
@@ -367,6 +477,8 @@ def crop_resample(
         )
     else:
         n = math.floor((t1 - t0) * fps + 1e-6) + 1
+        if n > MAX_FRAMES:
+            raise UserError(f"{where}: {n} frames at {fps:g} fps is more than a clip holds")
         times = t0 + np.arange(n) / fps
         x = np.clip(times * src_fps, 0.0, motion.num_frames - 1)
         lo = np.minimum(np.floor(x).astype(np.int64), motion.num_frames - 2)

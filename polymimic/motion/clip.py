@@ -19,6 +19,8 @@ computes from the same qpos. Conventions (also written into each file's ``meta``
 from __future__ import annotations
 
 import json
+import math
+import numbers
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -27,10 +29,16 @@ import numpy as np
 
 from polymimic import humanoid
 from polymimic.errors import UserError
+from polymimic.motion.npz import NpzArchive
 from polymimic.rotations import continuous_quats
 from polymimic.utils import atomic_write
 
 FORMAT_VERSION = 1
+# Bounds on any clip, and on what the importers accept from a source file; beyond them a file is
+# refused as damaged or in the wrong units.
+MIN_FPS, MAX_FPS = 1.0, 1000.0  # Hz
+MAX_POSITION_M = 1000.0  # |coordinate| of any body, m
+MAX_FRAMES = 216_000  # 2 h at 30 fps
 CONTACT_HEIGHT = 0.03  # m
 CONTACT_SPEED = 0.3  # m/s
 VELOCITY_RULE = (
@@ -89,14 +97,29 @@ def _validate(clip: Clip, where: str) -> None:
     }
     if T < 2:
         raise ClipError(f"{where}: a clip needs at least 2 frames")
-    if not (np.isfinite(clip.fps) and clip.fps > 0):
-        raise ClipError(f"{where}: frame rate must be > 0, got {clip.fps}")
+    check_fps(clip.fps, where)
     for name, shape in shapes.items():
         arr = getattr(clip, name)
         if arr.shape != shape:
             raise ClipError(f"{where}: {name} has shape {arr.shape}, expected {shape}")
         if arr.dtype != bool and not np.all(np.isfinite(arr)):
             raise ClipError(f"{where}: {name} holds NaN or inf")
+    far = max(float(np.abs(clip.body_pos).max()), float(np.abs(clip.qpos[:, :3]).max()))
+    if far > MAX_POSITION_M:
+        raise ClipError(f"{where}: a body is {far:.4g} m from the origin (more than 1 km)")
+
+
+def check_fps(fps, where: str, what: str = "frame rate") -> float:
+    """``fps`` as a float in [MIN_FPS, MAX_FPS] Hz, or a ClipError naming ``where``."""
+    if isinstance(fps, bool) or not isinstance(fps, numbers.Real):
+        raise ClipError(f"{where}: {what} must be a number, got {fps!r}")
+    try:
+        value = float(fps)
+    except OverflowError:  # an int beyond float range
+        value = math.inf
+    if not MIN_FPS <= value <= MAX_FPS:  # NaN fails too
+        raise ClipError(f"{where}: {what} must be {MIN_FPS:g} to {MAX_FPS:g} Hz, got {value:g}")
+    return value
 
 
 def save_clip(clip: Clip, path: str | Path) -> Path:
@@ -125,27 +148,42 @@ def save_clip(clip: Clip, path: str | Path) -> Path:
 
 def load_clip(path: str | Path) -> Clip:
     path = Path(path)
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            meta = json.loads(str(z["meta_json"]))
-            arrays = {k: z[k] for k in ARRAY_FIELDS}
-    except FileNotFoundError:
-        raise ClipError(f"{path}: no such clip file") from None
-    except (KeyError, ValueError, OSError, EOFError) as e:
-        raise ClipError(f"{path}: not a polymimic clip file ({e})") from None
-    if meta.get("format_version") != FORMAT_VERSION:
-        raise ClipError(f"{path}: clip format version {meta.get('format_version')} unsupported")
-    if meta.get("body_names") != list(humanoid.BODY_NAMES):
-        raise ClipError(f"{path}: clip was made for another humanoid (body names differ)")
+    with NpzArchive(path, ClipError, "clip file", "not a polymimic clip file") as z:
+        missing = [k for k in ("meta_json", *ARRAY_FIELDS) if k not in z]
+        if missing:
+            raise ClipError(f"{path}: not a polymimic clip file (no '{missing[0]}')")
+        meta = _read_meta(path, z.array("meta_json", kinds="U"))
+        arrays = {k: z.array(k, kinds="b" if k == "foot_contacts" else "f") for k in ARRAY_FIELDS}
     clip = Clip(
-        name=meta["name"],
-        fps=float(meta["fps"]),
+        name=meta.get("name") or path.stem,
+        fps=check_fps(meta["fps"], str(path)),
         source=meta.get("source", ""),
         meta=meta,
         **{k: arrays[k].astype(bool if k == "foot_contacts" else np.float64) for k in arrays},
     )
     _validate(clip, str(path))
     return clip
+
+
+def _read_meta(path: Path, text: np.ndarray) -> dict:
+    """A clip file's meta_json: a JSON object of this format version, humanoid and fields."""
+    try:
+        meta = json.loads(str(text)) if text.shape == () else None
+    except (ValueError, RecursionError):
+        meta = None
+    if not isinstance(meta, dict):
+        raise ClipError(f"{path}: not a polymimic clip file (meta_json is not a JSON object)")
+    if meta.get("format_version") != FORMAT_VERSION:
+        version = str(meta.get("format_version"))[:20]
+        raise ClipError(f"{path}: clip format version {version} unsupported")
+    if meta.get("body_names") != list(humanoid.BODY_NAMES):
+        raise ClipError(f"{path}: clip was made for another humanoid (body names differ)")
+    if "fps" not in meta:
+        raise ClipError(f"{path}: the clip's meta_json has no 'fps'")
+    for key in ("name", "source"):
+        if not isinstance(meta.get(key, ""), str):
+            raise ClipError(f"{path}: the clip's meta_json '{key}' is not a string")
+    return meta
 
 
 # --------------------------------------------------------------------------------------------
@@ -209,8 +247,7 @@ def clip_from_qpos(
         raise ClipError(f"{where}: qpos must be (T>=2, {humanoid.NQ}), got {qpos.shape}")
     if not np.all(np.isfinite(qpos)):
         raise ClipError(f"{where}: qpos holds NaN or inf")
-    if not (np.isfinite(fps) and fps > 0):
-        raise ClipError(f"{where}: frame rate must be > 0, got {fps}")
+    fps = check_fps(fps, where)
     model = model or humanoid.load_model()
     qpos[:, 3:7] = continuous_quats(qpos[:, 3:7])
     if place_on_floor:

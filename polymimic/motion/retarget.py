@@ -45,6 +45,7 @@ import torch
 
 from polymimic import humanoid
 from polymimic.errors import UserError
+from polymimic.motion.npz import one_line
 from polymimic.rotations import (
     axis_angle_to_matrix,
     continuous_euler_xyz,
@@ -733,10 +734,18 @@ def retarget(motion, weights: FitWeights | None = None) -> RetargetResult:
     """ACCAD BvhMotion -> SMPL humanoid qpos (T, 76), plus meta describing the method."""
     _check_skeleton(motion)
     fk = TorchFK()
-    scaled = scale_source(motion, fk)
-    root_rot0, hinge0 = rotation_copy(scaled.level_rot, motion.names)
-    glob = _copied_rotations(scaled.level_rot, motion.names)
-    qpos, info = fit(scaled, root_rot0, hinge0, glob, fk, weights)
+    try:
+        scaled = scale_source(motion, fk)
+        root_rot0, hinge0 = rotation_copy(scaled.level_rot, motion.names)
+        glob = _copied_rotations(scaled.level_rot, motion.names)
+        qpos, info = fit(scaled, root_rot0, hinge0, glob, fk, weights)
+    except (torch.linalg.LinAlgError, np.linalg.LinAlgError) as e:
+        raise UserError(
+            f"{motion.path}: the retarget fit failed numerically ({one_line(e, 160)}); the "
+            "motion is too far from a human one"
+        ) from None
+    if not np.isfinite(qpos).all():
+        raise UserError(f"{motion.path}: the retarget fit diverged (NaN or inf in its result)")
     meta = {
         "method": METHOD,
         "scale": round(scaled.scale, 6),
