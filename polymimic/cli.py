@@ -17,8 +17,9 @@ def _cmd_humanoid(args) -> None:
     if args.out in (None, "-"):
         sys.stdout.write(text)
         return
-    from polymimic.utils import atomic_write
+    from polymimic.utils import atomic_write, check_output_file
 
+    check_output_file(args.out)
     atomic_write(Path(args.out), lambda tmp: Path(tmp).write_text(text))
     print(f"wrote {args.out}")
 
@@ -53,7 +54,10 @@ def _cmd_motions_list(args) -> None:
 def _cmd_motions_import(args) -> None:
     from polymimic.dataset import import_dir
     from polymimic.motion.importer import import_paths, import_shipped
+    from polymimic.utils import check_output_dir, remove_stale_tmp
 
+    if args.out or not args.sources:  # before any retarget; then a killed import's leftovers
+        remove_stale_tmp(check_output_dir(args.out or import_dir()))
     if not args.sources:
         written = import_shipped(out_dir=Path(args.out) if args.out else import_dir())
     else:
@@ -87,10 +91,11 @@ def _cmd_motions_check(args) -> None:
 def _cmd_motions_render(args) -> None:
     from polymimic.dataset import resolve_clip
     from polymimic.motion.clip import load_clip
+    from polymimic.utils import check_output_file
     from polymimic.viz.render import render_reference
 
     clip = load_clip(resolve_clip(args.clip))
-    out = Path(args.out) if args.out else Path(f"{clip.name}.mp4")
+    out = check_output_file(args.out or f"{clip.name}.mp4")
     info = render_reference(clip, out, width=args.width, height=args.height, seconds=args.seconds)
     print(f"wrote {out}: {info}")
 

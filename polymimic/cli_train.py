@@ -9,6 +9,7 @@ from pathlib import Path
 
 from polymimic.dataset import SHIPPED_EXPERTS, demo_policy, released_models, resolve_checkpoint
 from polymimic.errors import UserError
+from polymimic.utils import check_output_dir, check_output_file
 
 
 def checkpoint_arg(text: str) -> Path:
@@ -27,6 +28,22 @@ def _check_clips(names) -> list[str]:
     return list(names)
 
 
+def _report(summary: dict, run: Path) -> None:
+    """Print a run's summary; a diverged run ends in one line naming its last good checkpoint."""
+    print(json.dumps(summary, indent=2))
+    if summary["stop_reason"] == "diverged":
+        saved = summary["checkpoint_iteration"]
+        kept = (
+            f"checkpoints/last.pt (iteration {saved}) is the last good one"
+            if saved is not None
+            else "no checkpoint was saved before"
+        )
+        raise UserError(
+            f"{run}: training diverged in iteration {summary['iteration'] + 1} "
+            f"({summary['diverged']}); {kept}"
+        )
+
+
 def _cmd_train_expert(args) -> None:
     from polymimic.learn.config import make_config
     from polymimic.learn.train import PPOTrainer
@@ -42,16 +59,17 @@ def _cmd_train_expert(args) -> None:
         ]
         cfg = make_config(args.preset, overrides, clips=tuple(_check_clips([args.clip])))
         trainer = PPOTrainer(cfg, run, kind="expert")
-    summary = trainer.train()
-    print(json.dumps(summary, indent=2))
+    _report(trainer.train(), run)
 
 
 def _cmd_eval(args) -> None:
     from polymimic.eval.evaluate import evaluate_checkpoint, format_results
 
     clips = _check_clips(args.clips) if args.clips else None
-    results = evaluate_checkpoint(args.checkpoint, clips=clips, backend=args.backend)
     out = Path(args.out) if args.out else Path(f"{Path(args.checkpoint).stem}.eval")  # in cwd
+    for suffix in (".json", ".csv"):  # write_results' two files
+        check_output_file(out.with_name(out.name + suffix))
+    results = evaluate_checkpoint(args.checkpoint, clips=clips, backend=args.backend)
     from polymimic.eval.evaluate import write_results
 
     paths = write_results(results, out)
@@ -72,6 +90,7 @@ def _cmd_train_unified(args) -> None:
     if args.resume:
         summary = PPOTrainer(None, run, resume=True, overrides=args.set).train()
     else:
+        check_output_dir(run, "--run")  # before loading the student
         clips = tuple(_check_clips(args.clips or PAPER_CLIPS))
         cfg = make_config(args.preset, args.set, clips=clips)
         init = getattr(args, "init", None)
@@ -85,7 +104,7 @@ def _cmd_train_unified(args) -> None:
             cfg = merge(cfg, {"freeze_actor_normalizer": True})
             cfg = apply_overrides(cfg, args.set)  # --set still wins (e.g. env.backend=warp)
         summary = PPOTrainer(cfg, run, init_checkpoint=init, kind=kind).train()
-    print(json.dumps(summary, indent=2))
+    _report(summary, run)
 
 
 def _parse_experts(items: list[str], clips: list[str], experts_dir: str) -> dict:
@@ -118,7 +137,7 @@ def _cmd_train_distill(args) -> None:
         if not args.run:
             raise UserError("--resume needs the --run folder to continue")
         summary = DistillTrainer(None, Path(args.run), resume=True, overrides=args.set).train()
-        print(json.dumps(summary, indent=2))
+        _report(summary, Path(args.run))
         return
     clips = _check_clips(args.clips or PAPER_CLIPS)
     fields = {
@@ -129,13 +148,15 @@ def _cmd_train_distill(args) -> None:
         fields["dagger_ratio"] = args.dagger_ratio
     cfg = make_distill_config(args.preset, args.set, **fields)
     cfg.validate()
-    summary = DistillTrainer(cfg, Path(args.run or "runs/distill")).train()
-    print(json.dumps(summary, indent=2))
+    run = Path(args.run or "runs/distill")
+    _report(DistillTrainer(cfg, run).train(), run)
 
 
 def _cmd_pipeline(args) -> None:
     from polymimic.learn.pipeline import PAPER_RATIOS, run_pipeline
 
+    check_output_dir(args.out, "--out")
+    check_output_dir(args.runs, "--runs")
     ratios = PAPER_RATIOS
     if args.dagger_ratios:
         try:
@@ -167,6 +188,7 @@ def _cmd_demo(args) -> None:
     from polymimic.policy.loader import load_policy
     from polymimic.viz.rollout import render_policy
 
+    out = check_output_dir(args.out, "--out")
     if args.checkpoint:
         ckpt = Path(args.checkpoint)
     else:
@@ -179,7 +201,6 @@ def _cmd_demo(args) -> None:
     results = evaluate_policy(policy)
     print(format_results(results))
     print(f"evaluated {len(results['clips'])} clips in {time.perf_counter() - t0:.1f} s")
-    out = Path(args.out)
     for clip in results["clips"]:
         info = render_policy(
             policy,
@@ -209,7 +230,7 @@ def _cmd_models(args) -> None:
 def _cmd_plot(args) -> None:
     from polymimic.eval.plots import plot_runs
 
-    out = plot_runs(args.runs, args.out, x=args.x)
+    out = plot_runs(args.runs, check_output_file(args.out), x=args.x)
     print(f"wrote {out}")
 
 

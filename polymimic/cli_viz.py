@@ -7,6 +7,7 @@ from pathlib import Path
 
 from polymimic.cli_train import checkpoint_arg
 from polymimic.errors import UserError
+from polymimic.utils import check_output_dir, check_output_file
 
 DEFAULT_HOST = "127.0.0.1"  # the viewer serves this machine only unless --host says otherwise
 DEFAULT_PORT = 8080
@@ -15,9 +16,11 @@ DEFAULT_PORT = 8080
 def _cmd_render(args) -> None:
     from polymimic.viz.rollout import as_clip, load_policy, render_policy
 
+    if args.out:
+        check_output_file(args.out)
     policy = load_policy(args.checkpoint)
     clip = as_clip(args.clip or policy.clips[0])
-    out = Path(args.out) if args.out else Path(f"{clip.name}.mp4")
+    out = Path(args.out) if args.out else check_output_file(f"{clip.name}.mp4")
     info = render_policy(
         policy, clip, out, seconds=args.seconds, width=args.width, height=args.height
     )
@@ -54,7 +57,7 @@ def _cmd_view(args) -> None:
 def _cmd_export_onnx(args) -> None:
     from polymimic.export.onnx import check_onnx, export_onnx
 
-    info = export_onnx(args.checkpoint, args.out)
+    info = export_onnx(args.checkpoint, check_output_dir(args.out, "--out"))
     print(f"wrote {info['onnx']} ({info['bytes']} bytes) and {info['metadata']}")
     if args.check:
         result = check_onnx(info["onnx"], args.checkpoint, steps=args.steps, clip=args.clip)

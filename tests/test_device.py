@@ -92,6 +92,7 @@ def test_gpu_trained_checkpoint_evaluates_and_plays_on_cpu(tmp_path):
     t = _train(tmp_path, "cpu")
     path = t.ckpt_dir / "last.pt"
     data = torch.load(path, weights_only=True)
+    del data["checksum"]  # edited by hand: no checksum to verify
     cfg = load_checkpoint(path)["config"]
     cfg["env"] = {**cfg["env"], "backend": "warp", "device": "cuda:7"}
     data["config"] = cfg if isinstance(data["config"], dict) else json.dumps(cfg)

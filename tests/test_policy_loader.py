@@ -96,6 +96,7 @@ def test_backend_rule_of_eval_and_the_one_env_tools(tmp_path):
 
 def test_a_bad_layout_is_refused_in_one_line(tmp_path, path):
     data = torch.load(path, weights_only=True)
+    del data["checksum"]  # edited by hand: no checksum to verify
     data["config"] = data["config"].replace('"num_future": 1', '"num_future": 2')
     torch.save(data, tmp_path / "k2.pt")
     with pytest.raises(UserError, match="incompatible observation layouts") as e:
@@ -192,6 +193,7 @@ def test_signature_is_the_compiled_body_not_its_text():
 
 def test_checkpoints_of_another_body_are_refused(tmp_path, path, monkeypatch):
     raw = torch.load(path, weights_only=True)
+    del raw["checksum"]  # edited by hand: no checksum to verify
     assert raw["humanoid"] == ckpt.humanoid_signature()
     legacy = dict(raw, humanoid="0f5cbad72e026009")  # the committed checkpoints' text hash
     torch.save(legacy, tmp_path / "legacy.pt")

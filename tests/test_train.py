@@ -127,12 +127,14 @@ def test_bad_checkpoints_and_clips_fail_cleanly(tmp_path):
     assert len(r.stderr.strip().splitlines()) == 1
 
     other = torch.load(good, weights_only=True)
+    del other["checksum"]  # edited by hand: no checksum to verify
     other["humanoid"] = "0" * 16
     torch.save(other, tmp_path / "other.pt")
     r = _run_cli(["eval", "--checkpoint", str(tmp_path / "other.pt")])
     assert r.returncode == 2 and "different humanoid" in r.stderr
 
     layout = torch.load(good, weights_only=True)
+    del layout["checksum"]
     obs = json.loads(layout["obs_layout"])
     obs["obs_dim"] += 1
     layout["obs_layout"] = json.dumps(obs)

@@ -37,7 +37,7 @@ def test_distillation_writes_tensorboard_events(tmp_path, walk_expert):
         assert steps[tag] == [1, 2], tag
     assert steps["eval_clip/walk_gt_err"] == [1, 2]
     header = next(csv.reader(open(run / "metrics.csv")))
-    assert header == ["iteration", "samples", "wall_s", "samples_per_s", "reward",
+    assert header == ["iteration", "samples", "wall_s", "samples_per_s", "sim_diverged", "reward",
                       "student_share", "nll", "action_mse", "lr", "eval_success",
                       "eval_gt_err"]  # fmt: skip
 

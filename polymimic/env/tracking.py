@@ -44,7 +44,7 @@ DRIVES = ("policy", "reference")
 class TrackingEnvConfig(Config):
     """Every environment default lives here; ``sim`` and ``reward`` are nested sections."""
 
-    num_future: int = param(2, "K future target frames in the observation (PM2: 2)", ge=0)
+    num_future: int = param(2, "K future target frames in the observation (PM2: 2)", ge=0, le=100)
     # "absolute": PD target = action_scale * clip(a, -1, 1), as PM2 (pi * a, offset 0 for SMPL's
     #   +-180 deg limits, sampled actions clamped); not PM3's pi * tanh(a): the policy bounds
     #   its own mean (tanh or a bounds loss) and the env only clamps.

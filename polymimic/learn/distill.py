@@ -26,6 +26,7 @@ from polymimic.learn.config import (
     config_to_dict,
     distill_config_from_dict,
 )
+from polymimic.learn.ppo import check_finite
 from polymimic.learn.trainer import Schedule, Trainer, to_cpu
 from polymimic.policy.checkpoint import check_obs_layout
 from polymimic.policy.loader import build_actor, env_config_of, load_policy
@@ -220,6 +221,11 @@ class DistillTrainer(Trainer):
             self.opt.step()
             losses.append(nll.detach())
             mses.append((mean - target).pow(2).mean().detach())
+        with torch.no_grad():  # one check (one sync) per iteration; finite but huge weights
+            actions = self.student.act(self.data_obs[idx])[0]  # overflow: their actions too
+            weights = self.student.state_dict().values()
+            check_finite("distillation loss, student weights or actions",
+                         [*losses, *weights, actions])  # fmt: skip
         nll, mse = torch.stack(losses).mean().item(), torch.stack(mses).mean().item()
         return {"nll": nll, "action_mse": mse, "lr": lr}
 

@@ -14,6 +14,7 @@ import torch
 
 from polymimic.configs import Config, param
 from polymimic.learn import distributed
+from polymimic.policy.checkpoint import finite
 from polymimic.policy.networks import Actor, Critic, ObsNormalizer
 
 
@@ -38,6 +39,19 @@ class PPOConfig(Config):
     # a fine-tune from a distilled student starts with a random critic whose advantages would
     # otherwise undo the student
     critic_warmup_iterations: int = param(0, "updates in which only the critic learns", ge=0)
+
+
+def all_finite(tensors) -> bool:
+    """Whether every tensor holds only finite numbers on every rank: the same answer on each
+    rank (one all-reduce), so that all stop together."""
+    flags = torch.stack([finite(t) for t in tensors]).all().float()
+    return bool(distributed.all_reduce_mean(flags) == 1.0)
+
+
+def check_finite(what: str, tensors) -> None:
+    """FloatingPointError (a diverged learner: the trainer stops the run) unless all_finite."""
+    if not all_finite(tensors):
+        raise FloatingPointError(f"{what} hold NaN or inf")
 
 
 def compute_gae(
@@ -172,8 +186,14 @@ class PPO:
                     loss = loss + actor_loss
                 loss.backward()
                 distributed.average_gradients(self.params)
-                torch.nn.utils.clip_grad_norm_(self.actor.net.parameters(), cfg.max_grad_norm)
-                torch.nn.utils.clip_grad_norm_(self.critic.net.parameters(), cfg.max_grad_norm)
+                actor_norm = torch.nn.utils.clip_grad_norm_(
+                    self.actor.net.parameters(), cfg.max_grad_norm
+                )
+                critic_norm = torch.nn.utils.clip_grad_norm_(
+                    self.critic.net.parameters(), cfg.max_grad_norm
+                )
+                # before the step: no non-finite gradient reaches the weights
+                check_finite("PPO loss or gradients", [loss, actor_norm, critic_norm])
                 if train_actor:
                     self.actor_opt.step()
                 self.critic_opt.step()
@@ -187,9 +207,19 @@ class PPO:
                 count += 1
                 if cfg.desired_kl is not None and train_actor:
                     self._adapt_lr(kl)
+        self._check_weights(obs[idx])
         out = {k: v / max(count, 1) for k, v in stats.items()}
         out["actor_lr"] = self.actor_opt.param_groups[0]["lr"] if train_actor else 0.0
         return out
+
+    @torch.no_grad()
+    def _check_weights(self, obs: torch.Tensor) -> None:
+        """Weights and statistics finite, and so are their outputs on a minibatch (finite but
+        huge weights overflow): else the update diverged."""
+        tensors = [*self.actor.state_dict().values(), *self.critic.state_dict().values()]
+        tensors += [*self.value_norm.state_dict().values()]
+        check_finite("PPO weights or normalisers", tensors)
+        check_finite("PPO actions or values", [self.actor.act(obs)[0], self.value(obs)])
 
     def _adapt_lr(self, kl: float) -> None:
         lr = self.actor_opt.param_groups[0]["lr"]

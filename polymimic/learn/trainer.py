@@ -3,9 +3,13 @@
 A run lives in one folder: ``config.json`` (resolved), ``checkpoints/last.pt`` and ``best.pt``
 (atomic), ``metrics.csv``, ``tb/`` (TensorBoard), ``eval_best.json`` and, once finished,
 ``summary.json``. ``resume=True`` continues from ``checkpoints/last.pt`` with nothing lost beyond
-it: counters, best evaluation and random state travel in every checkpoint. Under ``torchrun``
-each rank trains on its own environments; rank 0 alone evaluates, logs and writes, and its
-decision to stop is broadcast (wall clocks differ across ranks).
+it: counters, best evaluation and random state travel in every checkpoint. Every file a run
+rewrites is rewritten atomically; the temporary files of writes a kill interrupted are removed
+when a run starts in the folder again. A learner that diverges (a FloatingPointError from
+``iterate`` or a save: non-finite loss, gradients or weights) stops the run with stop_reason
+"diverged" before anything non-finite is saved: ``checkpoints/last.pt`` stays the last good one.
+Under ``torchrun`` each rank trains on its own environments; rank 0 alone evaluates, logs and
+writes, and its decision to stop is broadcast (wall clocks differ across ranks).
 """
 
 from __future__ import annotations
@@ -24,7 +28,7 @@ from polymimic.errors import UserError
 from polymimic.learn import distributed
 from polymimic.learn.config import config_to_dict
 from polymimic.policy.checkpoint import check_obs_layout, load_checkpoint, save_checkpoint
-from polymimic.utils import atomic_write
+from polymimic.utils import atomic_write, check_output_dir, remove_stale_tmp
 
 
 @dataclass(frozen=True)
@@ -197,6 +201,7 @@ class Trainer:
         self.samples = 0
         self.wall = 0.0
         self.best: dict | None = None
+        self.saved_iteration: int | None = None  # of checkpoints/last.pt
 
     # ---------------------------------------------------------------- what a subclass defines
     @property
@@ -233,6 +238,7 @@ class Trainer:
     # ---------------------------------------------------------------- run folder
     def _resume_state(self, resume: bool) -> dict | None:
         """``checkpoints/last.pt`` to continue from; refuses a fresh start over a checkpoint."""
+        check_output_dir(self.run_dir, "run folder")
         last = self.ckpt_dir / "last.pt"
         if resume:
             if not last.exists():
@@ -258,14 +264,23 @@ class Trainer:
     def _resume(self, state: dict) -> None:
         last = str(self.run_dir / "checkpoints" / "last.pt")
         check_obs_layout(state.get("obs_layout"), self.env.obs_layout, last, "this environment")
-        self.restore(state)
-        self._restore_progress(state)
+        try:
+            self.restore(state)
+            self._restore_progress(state)
+        except (KeyError, RuntimeError, TypeError, ValueError) as e:  # shapes, keys, types
+            what = (str(e).strip().splitlines() or [""])[0][:200]
+            raise UserError(
+                f"{last}: not a polymimic checkpoint of this run ({type(e).__name__}: {what})"
+            ) from None
+        self.saved_iteration = self.iteration
 
     def _open_run_folder(self, resumed: bool) -> None:
         """Rank 0: config.json, metrics.csv (cut back to the checkpoint on resume) and tb/."""
         if not self.main:
             return
         self.run_dir.mkdir(parents=True, exist_ok=True)
+        for folder in (self.run_dir, self.ckpt_dir):
+            remove_stale_tmp(folder)
         text = json.dumps(config_to_dict(self.cfg), indent=2)
         atomic_write(self.run_dir / "config.json", lambda t: Path(t).write_text(text))
         self.metrics = MetricsLog(self.run_dir / "metrics.csv", self.iteration if resumed else None)
@@ -276,7 +291,11 @@ class Trainer:
 
     # ---------------------------------------------------------------- checkpoints
     def save(self, name: str = "last.pt") -> Path:
-        return save_checkpoint(self.ckpt_dir / name, {**self.payload(), **self._progress_state()})
+        """Write a checkpoint; a FloatingPointError (nothing written) for non-finite tensors."""
+        path = save_checkpoint(self.ckpt_dir / name, {**self.payload(), **self._progress_state()})
+        if name == "last.pt":
+            self.saved_iteration = self.iteration
+        return path
 
     def _progress_state(self) -> dict:
         """Counters, best evaluation and random state, for the checkpoints."""
@@ -302,6 +321,7 @@ class Trainer:
 
     def _record_best(self, ev: dict) -> None:
         """Make ``ev`` the run's best: its summary, ``checkpoints/best.pt``, ``eval_best.json``."""
+        previous = self.best
         self.best = {
             "iteration": self.iteration,
             "samples": self.samples,
@@ -309,7 +329,11 @@ class Trainer:
             "success": ev["success"],
             "gt_err": ev["gt_err"],
         }
-        self.save("best.pt")
+        try:
+            self.save("best.pt")
+        except FloatingPointError:
+            self.best = previous
+            raise
         text = json.dumps(ev, indent=2)
         atomic_write(self.run_dir / "eval_best.json", lambda t: Path(t).write_text(text))
 
@@ -323,6 +347,11 @@ class Trainer:
         if (final and self.best is None) or (self.is_best_candidate() and improves(ev, self.best)):
             self._record_best(ev)
         return ev
+
+    def _sim_divergences(self) -> int:
+        """Envs the simulator has reported diverged (and reset) so far, summed over ranks."""
+        count = torch.tensor(float(self.env.sim.divergence_count), device=self.device)
+        return round(float(distributed.all_reduce_mean(count)) * distributed.world_size())
 
     def _log_row(self, row: dict) -> None:
         for k, v in row.items():
@@ -344,11 +373,18 @@ class Trainer:
             disable=not (self.show_progress and self.main),
         )
         last_eval: dict = {}
+        diverged: str | None = None  # what went non-finite
+        sim_diverged = self._sim_divergences()
         stop = schedule.stop_reason(self.iteration, self.samples, self.wall, last_eval)
         while stop is None:
             it_start = time.perf_counter()
-            obs, metrics = self.iterate(obs)
+            try:
+                obs, metrics = self.iterate(obs)
+            except FloatingPointError as e:  # raised on every rank alike (the checks all-reduce)
+                stop, diverged = "diverged", str(e)
+                break
             t_iter = time.perf_counter() - it_start
+            sim_before, sim_diverged = sim_diverged, self._sim_divergences()
             self.iteration += 1
             self.samples += samples_per_iteration
             self.wall = start_wall + (time.perf_counter() - t0)
@@ -357,18 +393,23 @@ class Trainer:
                 "samples": self.samples,
                 "wall_s": round(self.wall, 2),
                 "samples_per_s": round(samples_per_iteration / t_iter, 1),
+                "sim_diverged": sim_diverged - sim_before,  # envs reset after a divergence
                 **metrics,
                 "eval_success": "",  # filled on evaluation iterations (fixes the CSV header)
                 "eval_gt_err": "",
             }
             if self.main:
-                if schedule.evaluates(self.iteration):
-                    last_eval = self._log_eval(row)
-                self._log_row(row)
-                if schedule.saves(self.iteration):
-                    self.save()
-                stop = schedule.stop_reason(self.iteration, self.samples, self.wall, last_eval)
-            stop = distributed.broadcast_object(stop)
+                try:
+                    if schedule.evaluates(self.iteration):
+                        last_eval = self._log_eval(row)
+                    self._log_row(row)
+                    if schedule.saves(self.iteration):
+                        self.save()
+                except FloatingPointError as e:  # a save refused non-finite weights
+                    stop, diverged = "diverged", str(e)
+                else:
+                    stop = schedule.stop_reason(self.iteration, self.samples, self.wall, last_eval)
+            stop, diverged = distributed.broadcast_object((stop, diverged))
             seconds_per_iteration = (self.wall - start_wall) / (self.iteration - start_iteration)
             bar.show(
                 *schedule.progress(
@@ -380,8 +421,8 @@ class Trainer:
                 gt=f"{last_eval.get('gt_err', math.nan):.3f}",
             )
         bar.close()
-        if self.main and self.best is None:  # no evaluation counted: best is the final policy
-            self._log_eval({}, final=True)
+        if self.main and self.best is None and not diverged:
+            self._log_eval({}, final=True)  # no evaluation counted: best is the final policy
         summary = {
             "stop_reason": stop,
             "iteration": self.iteration,
@@ -390,8 +431,12 @@ class Trainer:
             "world_size": world,
             "best": self.best,
         }
+        if diverged:
+            summary["diverged"] = diverged
+            summary["checkpoint_iteration"] = self.saved_iteration  # last.pt, the last good one
         if self.main:
-            self.save()
+            if not diverged:
+                self.save()
             self.tb.close()
             text = json.dumps(summary, indent=2)
             atomic_write(self.run_dir / "summary.json", lambda t: Path(t).write_text(text))

@@ -12,13 +12,15 @@ import copy
 import dataclasses
 from dataclasses import dataclass
 
+import torch
+
 from polymimic import humanoid
 from polymimic.configs import from_dict, to_dict
+from polymimic.env import observations
 from polymimic.env.factory import make_env
-from polymimic.env.observations import obs_layout
 from polymimic.env.tracking import TrackingEnv, TrackingEnvConfig
 from polymimic.errors import UserError
-from polymimic.policy.checkpoint import check_obs_layout, load_checkpoint
+from polymimic.policy.checkpoint import check_obs_layout, check_state_dict, load_checkpoint
 from polymimic.policy.networks import Actor, Critic, PolicyConfig
 
 
@@ -113,24 +115,31 @@ def load_policy(path_or_policy, backend: str | None = None, device: str | None =
             device=device or path_or_policy.device,
         )
     path = str(path_or_policy)
-    data = load_checkpoint(path)
-    config = data.get("config")
-    if not isinstance(config, dict):
-        raise UserError(f"{path}: checkpoint has no training config")
+    data = load_checkpoint(path)  # structure, types, JSON, finiteness, checksum, humanoid
+    config = data["config"]
     try:
         env_cfg = env_config_of(config)
         policy_cfg = policy_config_of(config)
-    except (TypeError, UserError) as e:
-        raise UserError(f"{path}: bad config in checkpoint ({e})") from None
-    layout = obs_layout(env_cfg.num_future)
-    check_obs_layout(data.get("obs_layout"), layout, path, "this environment")
-    actor = build_actor(policy_cfg, int(layout["obs_dim"]), humanoid.NUM_DOF)
-    try:
-        actor.load_state_dict(data["actor"])
-    except (KeyError, RuntimeError) as e:
-        raise UserError(f"{path}: actor weights do not fit its config ({e})") from None
+    except (TypeError, ValueError, UserError) as e:
+        raise UserError(f"{path}: not a polymimic checkpoint: bad config ({e})") from None
+    state = data["actor"]
+    if len(policy_cfg.actor_hidden) >= len(state):  # each layer adds a weight and a bias
+        raise UserError(
+            f"{path}: not a polymimic checkpoint: its config has {len(policy_cfg.actor_hidden)}"
+            f" hidden layers, its actor only {len(state)} tensors"
+        )
+    layout = observations.obs_layout(env_cfg.num_future)
+    check_obs_layout(data["obs_layout"], layout, path, "this environment")
+    obs_dim = int(layout["obs_dim"])
+    with torch.device("meta"):  # the shapes the config implies, nothing allocated
+        expected = build_actor(policy_cfg, obs_dim, humanoid.NUM_DOF).state_dict()
+    check_state_dict(path, "actor", state, expected)
+    actor = build_actor(policy_cfg, obs_dim, humanoid.NUM_DOF)
+    actor.load_state_dict(state)
     actor.eval()
-    clips = [str(c) for c in (data.get("clips") or config.get("clips") or [])]
+    clips = data.get("clips") or config.get("clips") or []
+    if not isinstance(clips, list) or not all(isinstance(c, str) for c in clips):
+        raise UserError(f"{path}: not a polymimic checkpoint: its clips are {type(clips).__name__}")
     policy = Policy(
         actor, env_cfg, policy_cfg, clips, str(data.get("kind", "")), data, path, backend, device
     )

@@ -17,6 +17,7 @@ kinematics.
 
 from __future__ import annotations
 
+import socket
 import threading
 import time
 from dataclasses import dataclass, field
@@ -35,6 +36,7 @@ FOLLOW_HEIGHT = 0.9  # m; the camera looks at the pelvis xy at this height
 CAMERA_OFFSET = np.array([0.0, -3.5, 0.5])  # m from the look-at point: the right side (+x walk)
 DEFAULT_HOST = "127.0.0.1"
 DEFAULT_PORT = 8080
+RESOLVE_TIMEOUT_S = 5.0  # a name the resolver cannot answer for this long is refused
 
 
 # --------------------------------------------------------------------------------------------
@@ -129,6 +131,36 @@ def default_clips(policy=None) -> list:
 # The viewer
 
 
+def check_host(host: str, timeout_s: float = RESOLVE_TIMEOUT_S) -> None:
+    """A one-line UserError unless ``host`` resolves (within timeout_s) to an address of this
+    machine: viser waits forever for a server that cannot bind."""
+    found: dict = {}
+
+    def resolve():
+        try:
+            found["infos"] = socket.getaddrinfo(host, None, type=socket.SOCK_STREAM)
+        except (OSError, UnicodeError) as e:
+            found["error"] = e
+
+    resolver = threading.Thread(target=resolve, name="polymimic-resolve", daemon=True)
+    resolver.start()
+    resolver.join(timeout_s)
+    if resolver.is_alive():
+        raise UserError(f"--host {host}: no answer from name resolution in {timeout_s:g} s")
+    if "error" in found:
+        e = found["error"]
+        raise UserError(f"--host {host}: cannot resolve ({getattr(e, 'strerror', None) or e})")
+    problems = []
+    for family, kind, proto, _, address in found["infos"]:
+        with socket.socket(family, kind, proto) as probe:
+            try:
+                probe.bind((address[0], 0, *address[2:]))  # any free port: only the address
+                return
+            except OSError as e:
+                problems.append(f"{address[0]}: {e.strerror}")
+    raise UserError(f"--host {host}: not an address of this machine ({'; '.join(problems)})")
+
+
 class Viewer:
     """A viser server showing clips and (with a policy) their rollouts. Thread-safe."""
 
@@ -144,6 +176,7 @@ class Viewer:
 
         from polymimic.viz.rollout import as_clip, load_policy
 
+        check_host(host)  # before any work
         self.policy = load_policy(checkpoint) if checkpoint is not None else None
         clips = [as_clip(c) for c in (clips or default_clips(self.policy))]
         if not clips:
