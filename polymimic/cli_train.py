@@ -9,7 +9,7 @@ from pathlib import Path
 
 from polymimic.dataset import SHIPPED_EXPERTS, demo_policy, released_models, resolve_checkpoint
 from polymimic.errors import UserError
-from polymimic.utils import check_output_dir, check_output_file
+from polymimic.utils import check_output_dir, check_output_file, remove_stale_tmp
 
 
 def checkpoint_arg(text: str) -> Path:
@@ -155,8 +155,8 @@ def _cmd_train_distill(args) -> None:
 def _cmd_pipeline(args) -> None:
     from polymimic.learn.pipeline import PAPER_RATIOS, run_pipeline
 
-    check_output_dir(args.out, "--out")
-    check_output_dir(args.runs, "--runs")
+    remove_stale_tmp(check_output_dir(args.out, "--out"))  # Table 1's folder: the pipeline's
+    check_output_dir(args.runs, "--runs")  # (each run cleans its own folder)
     ratios = PAPER_RATIOS
     if args.dagger_ratios:
         try:
@@ -189,6 +189,7 @@ def _cmd_demo(args) -> None:
     from polymimic.viz.rollout import render_policy
 
     out = check_output_dir(args.out, "--out")
+    remove_stale_tmp(out)  # the videos of a killed demo
     if args.checkpoint:
         ckpt = Path(args.checkpoint)
     else:
