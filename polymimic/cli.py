@@ -9,6 +9,7 @@ import sys
 from pathlib import Path
 
 from polymimic.errors import UserError
+from polymimic.utils import atomic_write, check_output_file
 
 DEBUG_FLAG = "--debug"
 
@@ -20,7 +21,6 @@ def _cmd_humanoid(args) -> None:
     if args.out in (None, "-"):
         sys.stdout.write(text)
         return
-    from polymimic.utils import atomic_write, check_output_file
 
     check_output_file(args.out)
     atomic_write(Path(args.out), lambda tmp: Path(tmp).write_text(text))
@@ -106,14 +106,13 @@ def _cmd_motions_export(args) -> None:
     from polymimic.dataset import resolve_clip
     from polymimic.motion.amass import export_amass, export_filename
     from polymimic.motion.clip import load_clip
-    from polymimic.motion.importer import check_out_dir
 
     clip = load_clip(resolve_clip(args.clip))
     name = export_filename(clip.name, args.format)
     out = Path(args.out) if args.out else Path(name)
     if out.is_dir():
         out = out / name
-    check_out_dir(out.parent, f"--out {out}: the folder")
+    check_output_file(out)
     export_amass(clip, out, args.format)
     print(f"wrote {out}")
 
@@ -130,7 +129,6 @@ def _cmd_motions_check(args) -> None:
 def _cmd_motions_render(args) -> None:
     from polymimic.dataset import resolve_clip
     from polymimic.motion.clip import load_clip
-    from polymimic.utils import check_output_file
     from polymimic.viz.render import render_reference
 
     clip = load_clip(resolve_clip(args.clip))

@@ -30,6 +30,7 @@ from dataclasses import MISSING, fields, is_dataclass
 from polymimic.errors import UserError
 
 _NONE_WORDS = ("none", "null")
+MAX_LIST_ITEMS = 4096  # a config list (clips, hidden sizes); more is a mistake, not a setting
 _TRUE_WORDS = ("true", "yes", "on", "1")
 _FALSE_WORDS = ("false", "no", "off", "0")
 
@@ -139,7 +140,7 @@ def apply_overrides(cfg, overrides: list[str] | None, where: str = "--set"):
         try:
             cfg = merge(cfg, nested)
         except UserError as e:
-            raise UserError(f"{where} {text}: {e}") from None
+            raise UserError(f"{where} {_short(text)}: {e}") from None
     return cfg
 
 
@@ -251,6 +252,8 @@ def _coerce_tuple(value, args, where: str) -> tuple:
             value = [_Raw(x.strip()) for x in text.split(",")]
     if isinstance(value, str) or not isinstance(value, list | tuple):
         raise _type_error(where, tuple[item, ...], value)
+    if len(value) > MAX_LIST_ITEMS:
+        raise UserError(f"{where}: a list of {len(value)} items (at most {MAX_LIST_ITEMS})")
     return tuple(_coerce(v, item, f"{where}[{i}]") for i, v in enumerate(value))
 
 
@@ -270,8 +273,17 @@ def _number(text: str, where: str, hint):
         raise UserError(f"{where}: expected {_type_name(hint)}, got '{text}'") from None
 
 
+def _short(text: str, limit: int = 60) -> str:
+    """``text`` cut to ``limit`` characters for a one-line message."""
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
 def _type_error(where: str, hint, value) -> UserError:
-    got = f"'{value}'" if isinstance(value, str) else f"{value!r} ({type(value).__name__})"
+    got = (
+        f"'{_short(value)}'"
+        if isinstance(value, str)
+        else f"{_short(repr(value))} ({type(value).__name__})"
+    )
     return UserError(f"{where}: expected {_type_name(hint)}, got {got}")
 
 
@@ -282,7 +294,7 @@ def _check_range(value, f, hint, where: str) -> None:
     choices = m.get("choices")
     if choices is not None and value not in choices:
         raise UserError(
-            f"{where}: {value!r} is not allowed ({_type_name(hint)}, one of "
+            f"{where}: {_short(repr(value))} is not allowed ({_type_name(hint)}, one of "
             f"{', '.join(map(repr, choices))})"
         )
     # operator's comparisons are exact for ints beyond float range too
@@ -291,9 +303,8 @@ def _check_range(value, f, hint, where: str) -> None:
     values = value if isinstance(value, tuple) else (value,)
     for v in values:
         if not all(test(v, b) for test, b in bounds):
-            raise UserError(
-                f"{where}: {value!r} is out of range ({_type_name(hint)} {_range_text(f)})"
-            )
+            allowed = f"{_type_name(hint)} {_range_text(f)}"
+            raise UserError(f"{where}: {_short(repr(value))} is out of range ({allowed})")
 
 
 def _range_text(f) -> str:
@@ -303,14 +314,18 @@ def _range_text(f) -> str:
     high = ("]", m["le"]) if m.get("le") is not None else (")", m.get("lt"))
     parts = []
     if low[1] is not None and high[1] is not None:
-        parts.append(f"in {low[0]}{low[1]:g}, {high[1]:g}{high[0]}")
+        parts.append(f"in {low[0]}{_bound(low[1])}, {_bound(high[1])}{high[0]}")
     elif low[1] is not None:
-        parts.append(f"{'>=' if low[0] == '[' else '>'} {low[1]:g}")
+        parts.append(f"{'>=' if low[0] == '[' else '>'} {_bound(low[1])}")
     elif high[1] is not None:
-        parts.append(f"{'<=' if high[0] == ']' else '<'} {high[1]:g}")
+        parts.append(f"{'<=' if high[0] == ']' else '<'} {_bound(high[1])}")
     if m.get("choices") is not None:
         parts.append("one of " + ", ".join(map(repr, m["choices"])))
     return ", ".join(parts)
+
+
+def _bound(x) -> str:
+    return str(x) if isinstance(x, int) else f"{x:g}"
 
 
 def _type_name(hint) -> str:

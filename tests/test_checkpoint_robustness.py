@@ -137,7 +137,7 @@ CASES = {
     ),
     "config with 10,000 layers": (
         _config(lambda c: c["policy"].update(actor_hidden=[8] * 10**4)),
-        "its config has 10000 hidden layers, its actor only 10 tensors",
+        "a list of 10000 items (at most 4096)",
     ),
 }
 

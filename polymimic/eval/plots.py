@@ -7,6 +7,7 @@ import math
 from pathlib import Path
 
 from polymimic.errors import UserError
+from polymimic.utils import atomic_write
 
 
 def read_metrics(run_dir: str | Path) -> list[dict[str, float]]:
@@ -38,8 +39,7 @@ def _save(fig, out: str | Path) -> Path:
 
     fig.tight_layout()
     out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=100)
+    atomic_write(out, lambda tmp: fig.savefig(tmp, dpi=100, format=out.suffix[1:] or "png"))
     plt.close(fig)
     return out
 

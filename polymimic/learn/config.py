@@ -23,7 +23,7 @@ class RunConfig(Config):
     """What every training run has: its clips, environment, network, budgets and cadence."""
 
     clips: tuple[str, ...] = param(("walk",), "clip names of the dataset spec")
-    num_envs: int = param(512, "parallel environments", ge=1)
+    num_envs: int = param(512, "parallel environments", ge=1, le=1 << 20)
     max_iterations: int = param(1000, "stop after this many iterations", ge=1)
     max_minutes: float = param(0.0, "stop after this wall time (0: no limit)", ge=0)
     eval_every: int = param(25, "iterations between evaluations", ge=1)
@@ -50,7 +50,7 @@ class RunConfig(Config):
 class TrainConfig(RunConfig):
     """A PPO run: a stage-1 expert, a stage-3 fine-tune or the from-scratch baseline."""
 
-    num_envs: int = param(4096, "parallel environments", ge=1)
+    num_envs: int = param(4096, "parallel environments", ge=1, le=1 << 20)
     max_iterations: int = param(5000, "stop after this many iterations", ge=1)
     eval_every: int = param(50, "iterations between evaluations", ge=1)
     max_samples: int = param(0, "stop after this many env samples (0: no limit)", ge=0)
@@ -67,15 +67,15 @@ class DistillConfig(RunConfig):
     """Stage 2: BC warm-up, then DAgger with a share ``dagger_ratio`` of student-driven envs."""
 
     experts: dict[str, str] = param(factory=dict, doc="clip -> expert checkpoint path")
-    horizon: int = param(32, "control steps per env per iteration", ge=1)
+    horizon: int = param(32, "control steps per env per iteration", ge=1, le=100_000)
     warmup_iterations: int = param(100, "pure BC iterations (all expert-driven)", ge=0)
     dagger_ratio: float = param(0.75, "share of student-driven envs after the warm-up", ge=0, le=1)
     student_samples_actions: bool = param(True, "student-driven envs sample from its Gaussian")
-    dataset_size: int = param(1_000_000, "most recent labelled samples kept", ge=1)
-    epochs: int = param(2, "passes over a slice of the dataset per iteration", ge=1)
-    batch_size: int = param(4096, "samples per gradient step", ge=1)
-    updates_per_iteration: int = param(8, "gradient steps per iteration", ge=1)
-    lr: float = param(3e-4, "Adam learning rate", gt=0)
+    dataset_size: int = param(1_000_000, "most recent labelled samples kept", ge=1, le=10**9)
+    epochs: int = param(2, "passes over a slice of the dataset per iteration", ge=1, le=1000)
+    batch_size: int = param(4096, "samples per gradient step", ge=1, le=10**8)
+    updates_per_iteration: int = param(8, "gradient steps per iteration", ge=1, le=10_000)
+    lr: float = param(3e-4, "Adam learning rate", gt=0, le=1)
     lr_final_frac: float = param(1.0, "linear decay to lr * this over the budget", gt=0, le=1)
     max_grad_norm: float = param(1.0, "gradient-norm clip", gt=0)
 

@@ -197,7 +197,7 @@ def run_job(job: Job, threads: int = 0, show_progress: bool = False) -> dict:
     _apply_threads(job, threads)
     status = _run_status(job.run, job.cfg)
     if status == "done":
-        return json.loads((job.run / "summary.json").read_text())
+        return _finished(job, json.loads((job.run / "summary.json").read_text()))
     resume = status == "partial"
     if job.kind == "distill":
         trainer = DistillTrainer(
@@ -212,7 +212,18 @@ def run_job(job: Job, threads: int = 0, show_progress: bool = False) -> dict:
             kind=job.kind,
             show_progress=show_progress,
         )
-    return trainer.train()
+    return _finished(job, trainer.train())
+
+
+def _finished(job: Job, summary: dict) -> dict:
+    """A run's summary; a diverged run stops the pipeline (its rows would be no result)."""
+    if summary.get("stop_reason") == "diverged":
+        raise UserError(
+            f"{job.run}: {job.name} diverged (checkpoints/last.pt, iteration "
+            f"{summary.get('checkpoint_iteration')}, is its last good state); lower its "
+            "learning rate (--set) or remove the folder to train it again"
+        )
+    return summary
 
 
 def plan_jobs(

@@ -22,14 +22,14 @@ from polymimic.policy.networks import Actor, Critic, ObsNormalizer
 class PPOConfig(Config):
     """The defaults are the anchors' (ProtoMotions 2) values, the paper's setting."""
 
-    horizon: int = param(32, "control steps per env per iteration", ge=1)
+    horizon: int = param(32, "control steps per env per iteration", ge=1, le=100_000)
     gamma: float = param(0.99, "discount", ge=0, le=1)
     lam: float = param(0.95, "GAE lambda", ge=0, le=1)
     clip: float = param(0.2, "ratio clip", gt=0)
-    epochs: int = param(1, "passes over the rollout per iteration", ge=1)
-    minibatches: int = param(8, "minibatches per epoch", ge=1)
-    actor_lr: float = param(2e-5, "actor learning rate", gt=0)
-    critic_lr: float = param(1e-4, "critic learning rate", gt=0)
+    epochs: int = param(1, "passes over the rollout per iteration", ge=1, le=1000)
+    minibatches: int = param(8, "minibatches per epoch", ge=1, le=1 << 16)
+    actor_lr: float = param(2e-5, "actor learning rate", gt=0, le=1)
+    critic_lr: float = param(1e-4, "critic learning rate", gt=0, le=1)
     max_grad_norm: float = param(50.0, "gradient-norm clip", gt=0)
     value_coef: float = param(1.0, "value-loss weight", ge=0)
     bounds_coef: float = param(10.0, "quadratic penalty on |mean| > 1 (absolute mode)", ge=0)

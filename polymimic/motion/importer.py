@@ -17,6 +17,7 @@ from polymimic.motion.bvh import import_bvh
 from polymimic.motion.clip import Clip, save_clip
 from polymimic.motion.smpl_pkl import read_pkl
 from polymimic.motion.upaxis import UP_CHOICES
+from polymimic.utils import check_output_dir
 
 SUFFIXES = (".bvh", ".npz", ".pkl")
 UNKNOWN_LICENCE = "unknown (not stated by the source; give it with --licence)"
@@ -103,18 +104,6 @@ def expand_sources(sources: list[Path], suffixes=SUFFIXES) -> list[Path]:
     return files
 
 
-def check_out_dir(out_dir: Path, flag: str = "--out") -> Path:
-    """An output folder that can be made: not an existing file, not under one."""
-    out_dir = Path(out_dir)
-    for p in (out_dir, *out_dir.parents):
-        if p.exists():
-            if not p.is_dir():
-                what = "is an existing file" if p == out_dir else f"is under the file {p}"
-                raise UserError(f"{flag} {out_dir}: {what}; give a folder")
-            break
-    return out_dir
-
-
 def import_paths(
     sources: list[Path],
     out_dir: Path,
@@ -126,7 +115,7 @@ def import_paths(
     """Import files or folders into out_dir/<name>.npz, each clip with its licence (see
     :func:`set_licence`). The output folder is checked first, all inputs are read before any
     write, and two sources that would write the same clip are refused."""
-    out_dir = check_out_dir(out_dir)
+    out_dir = check_output_dir(out_dir)
     files = expand_sources(sources)
     by_name: dict[str, Path] = {}
     clips = []
@@ -151,7 +140,7 @@ def import_spec(spec: ClipSpec, fps: float = 30.0) -> Clip:
 def import_shipped(out_dir: Path | None = None) -> list[Path]:
     """Import every clip named in the dataset spec into the data folder's clips/ (or out_dir)."""
     specs, attribution = load_spec()
-    out_dir = check_out_dir(Path(out_dir) if out_dir else clips_dir())
+    out_dir = check_output_dir(Path(out_dir) if out_dir else clips_dir())
     written = []
     for spec in specs:
         clip = import_spec(spec)

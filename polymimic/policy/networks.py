@@ -20,8 +20,8 @@ ACTIVATIONS = {"relu": nn.ReLU, "elu": nn.ELU, "tanh": nn.Tanh, "silu": nn.SiLU}
 
 @dataclass
 class PolicyConfig(Config):
-    actor_hidden: tuple[int, ...] = param((1024, 512), "actor MLP hidden sizes", ge=1)
-    critic_hidden: tuple[int, ...] = param((1024, 512), "critic MLP hidden sizes", ge=1)
+    actor_hidden: tuple[int, ...] = param((1024, 512), "actor MLP hidden sizes", ge=1, le=1 << 16)
+    critic_hidden: tuple[int, ...] = param((1024, 512), "critic MLP hidden sizes", ge=1, le=1 << 16)
     activation: str = param("relu", "hidden activation", choices=tuple(ACTIVATIONS))
     action_std: float = param(0.055, "fixed Gaussian std of the actions (PM2 logstd -2.9)", gt=0)
     init_output_scale: float = param(0.01, "scale of the output layer's initial weights", gt=0)
