@@ -27,6 +27,7 @@ _MODELS = _PACKAGE / "models"
 SHIPPED_EXPERTS = _MODELS / "experts"  # experts/<clip>.pt: the stage-1 expert of <clip>
 _UNIFIED = _MODELS / "unified"  # unified/<name>.pt: Table 1's unified policies
 _RELEASED_INDEX = _MODELS / "released.toml"
+_RELEASED_DIGESTS = _MODELS / "SHA256SUMS"  # `sha256sum` of every shipped .pt, as released
 
 
 def data_dir() -> Path:
@@ -140,6 +141,19 @@ def resolve_checkpoint(name_or_path: str | Path) -> Path:
             f"(released: {', '.join(models)}; `polymimic models` lists them with their paths)"
         )
     return models[str(name_or_path)].path
+
+
+def released_digest(path: str | Path) -> str | None:
+    """The sha256 a shipped model file was released with (None for any other file): the
+    models written before checkpoints carried their own checksum are verified by this."""
+    path = Path(path).resolve()
+    if _MODELS not in path.parents or not _RELEASED_DIGESTS.is_file():
+        return None
+    for line in _RELEASED_DIGESTS.read_text().splitlines():
+        digest, _, name = line.partition("  ")
+        if (_MODELS / name).resolve() == path:
+            return digest
+    return None
 
 
 def demo_policy() -> tuple[str, Path]:

@@ -251,3 +251,27 @@ def test_every_committed_checkpoint_still_loads():
         assert ckpt.checkpoint_problem(raw) is None, m.name
         policy = load_policy(m.path)
         assert policy.clips and policy.actor.obs_dim == policy.obs_layout["obs_dim"]
+
+
+def test_shipped_models_are_verified_against_their_release_digests(tmp_path, monkeypatch):
+    """The committed models predate the in-file checksum: SHA256SUMS guards their bytes."""
+    import hashlib
+    import shutil
+
+    from polymimic import dataset
+
+    walk = dataset.SHIPPED_EXPERTS / "walk.pt"
+    assert dataset.released_digest(walk) == hashlib.sha256(walk.read_bytes()).hexdigest()
+    ckpt.load_checkpoint(walk)  # the shipped file itself loads
+    assert dataset.released_digest(tmp_path / "walk.pt") is None  # not a shipped file
+    models = tmp_path / "models"
+    (models / "experts").mkdir(parents=True)
+    flipped = bytearray(walk.read_bytes())
+    flipped[len(flipped) // 2] ^= 0x10  # one bit in the middle of the weights
+    (models / "experts" / "walk.pt").write_bytes(bytes(flipped))
+    shutil.copy(dataset._RELEASED_DIGESTS, models / "SHA256SUMS")
+    monkeypatch.setattr(dataset, "_MODELS", models)
+    monkeypatch.setattr(dataset, "_RELEASED_DIGESTS", models / "SHA256SUMS")
+    with pytest.raises(UserError, match="differ from its release") as e:
+        ckpt.load_checkpoint(models / "experts" / "walk.pt")
+    assert "\n" not in str(e.value)

@@ -29,6 +29,7 @@ import numpy as np
 import torch
 
 from polymimic import humanoid
+from polymimic.dataset import released_digest
 from polymimic.errors import UserError
 from polymimic.utils import atomic_write
 
@@ -290,6 +291,9 @@ def load_checkpoint(path: str | Path) -> dict:
     path = Path(path)
     if not path.is_file():
         raise UserError(f"{path}: no such checkpoint")
+    released = released_digest(path)
+    if released is not None and hashlib.sha256(path.read_bytes()).hexdigest() != released:
+        raise UserError(f"{path}: a shipped model whose bytes differ from its release (SHA256SUMS)")
     try:
         data = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # truncated, corrupt, or not a torch file
