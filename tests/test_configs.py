@@ -54,10 +54,7 @@ def test_values_are_read_as_their_fields_type():
     [
         ("ppo=3", r"ppo is a section \(PPOConfig\)"),
         ("ppo.actor_lr=fast", r"TrainConfig.ppo.actor_lr: expected float, got 'fast'"),
-        (
-            "ppo.actor_lr=-1",
-            r"TrainConfig.ppo.actor_lr: -1.0 is out of range \(float in \(0, 1\]\)",
-        ),
+        ("ppo.actor_lr=-1", r"TrainConfig.ppo.actor_lr: -1.0 is out of range \(float > 0\)"),
         ("num_envs=1e308", r"num_envs: 1000.*\.\.\. is out of range \(int in \[1, 1048576\]\)"),
         ("ppo.gamma=2", r"out of range \(float in \[0, 1\]\)"),
         ("ppo.actor_rl=1e-4", r"unknown field 'actor_rl' of PPOConfig"),
@@ -123,7 +120,7 @@ def test_presets_are_values_of_the_config_classes():
 
 def test_describe_lists_every_leaf_field_with_type_and_range():
     rows = {r["field"]: r for r in describe(make_config("cpu"))}
-    assert rows["ppo.actor_lr"]["type"] == "float" and rows["ppo.actor_lr"]["range"] == "in (0, 1]"
+    assert rows["ppo.actor_lr"]["type"] == "float" and rows["ppo.actor_lr"]["range"] == "> 0"
     assert rows["env.start_prob"]["range"] == "in [0, 1]"
     assert rows["env.sim.timestep"]["value"] == pytest.approx(1 / 120)
     assert rows["policy.actor_hidden"]["value"] == (512, 256)

@@ -75,7 +75,7 @@ class DistillConfig(RunConfig):
     epochs: int = param(2, "passes over a slice of the dataset per iteration", ge=1, le=1000)
     batch_size: int = param(4096, "samples per gradient step", ge=1, le=10**8)
     updates_per_iteration: int = param(8, "gradient steps per iteration", ge=1, le=10_000)
-    lr: float = param(3e-4, "Adam learning rate", gt=0, le=1)
+    lr: float = param(3e-4, "Adam learning rate", gt=0)
     lr_final_frac: float = param(1.0, "linear decay to lr * this over the budget", gt=0, le=1)
     max_grad_norm: float = param(1.0, "gradient-norm clip", gt=0)
 
