@@ -35,6 +35,7 @@ The result is a (T, 76) qpos; :func:`polymimic.motion.clip.clip_from_qpos` turns
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import time
 from dataclasses import dataclass
@@ -203,6 +204,14 @@ class TorchFK:
         self.geom_half = torch.tensor(half, dtype=dtype)
         self.geom_radius = torch.tensor(np.where(cap, size[:, 0], 0.0), dtype=dtype)
 
+    def astype(self, dtype) -> TorchFK:
+        """The same FK computing in another dtype."""
+        out = copy.copy(self)
+        out.dtype = dtype
+        for name in ("offsets", "geom_pos", "geom_mat", "geom_half", "geom_radius"):
+            setattr(out, name, getattr(self, name).to(dtype))
+        return out
+
     def __call__(self, root_pos, root_rot, hinge):
         T = hinge.shape[0]
         local = euler_xyz_to_matrix(hinge.reshape(T, humanoid.NUM_BODIES - 1, 3))
@@ -219,9 +228,20 @@ class TorchFK:
         gpos = pos + torch.einsum("tbij,bj->tbi", rot, self.geom_pos)
         return gpos, rot @ self.geom_mat
 
-    def lowest_z(self, pos, rot):
+    def lowest_points(self, pos, rot):
+        """The lowest point of each body's geom (T,24,3) and its height (T,24).
+
+        The point is the box corner or capsule end lowest in the world (the capsule's radius
+        then lies straight below it); it moves with its body, which makes its Jacobian that of a
+        body point.
+        """
         gpos, grot = self.geoms(pos, rot)
-        return gpos[..., 2] - (grot[..., 2, :].abs() * self.geom_half).sum(-1) - self.geom_radius
+        side = torch.sign(grot[..., 2, :]) * self.geom_half  # (T,24,3) along the geom's axes
+        point = gpos - (grot * side[..., None, :]).sum(-1)
+        return point, point[..., 2] - self.geom_radius
+
+    def lowest_z(self, pos, rot):
+        return self.lowest_points(pos, rot)[1]
 
 
 # --------------------------------------------------------------------------------------------
@@ -390,12 +410,10 @@ def scale_source(motion, fk: TorchFK | None = None) -> ScaledSource:
 def rotation_copy(src_rot: np.ndarray, names: list[str]) -> tuple[np.ndarray, np.ndarray]:
     """Root rotation (T,3,3) and hinge angles (T,69) copying the source's world rotations."""
     glob = _copied_rotations(src_rot, names)
-    hinge = np.zeros((len(src_rot), humanoid.NUM_DOF))
-    for b in range(1, humanoid.NUM_BODIES):
-        p = humanoid.PARENTS[b]
-        local = np.swapaxes(glob[:, p], -1, -2) @ glob[:, b]
-        hinge[:, 3 * (b - 1) : 3 * b] = continuous_euler_xyz(matrix_to_euler_xyz(local))
-    return glob[:, 0], hinge
+    parent = glob[:, list(humanoid.PARENTS[1:])]
+    local = np.swapaxes(parent, -1, -2) @ glob[:, 1:]  # (T, 23, 3, 3)
+    hinge = continuous_euler_xyz(matrix_to_euler_xyz(local))
+    return glob[:, 0], hinge.reshape(len(src_rot), humanoid.NUM_DOF)
 
 
 # --------------------------------------------------------------------------------------------
@@ -438,6 +456,55 @@ def contact_pins(scaled: ScaledSource) -> tuple[np.ndarray, np.ndarray]:
 
 NV_FIT = 6 + humanoid.NUM_DOF  # per-frame unknowns: root position, root rotation step, hinges
 
+# Solver settings of :func:`fit` (measured on walk, crawl and crouch-to-lie takes; see
+# benchmarks/importer_throughput.py).
+ACTIVE_SET_SOLVES = 3  # linear solves per step at most while the floor's active set settles
+ACTIVE_SET_SLACK = 0.002  # m: new predicted penetrations shallower than this wait for the next step
+FIT_DTYPE = torch.float32  # the fit's arithmetic: the same figures as float64, 1.6x faster
+PCG_RTOL = 0.03  # truncated inner solve: residual relative to the gradient
+PCG_ITERATIONS = 30
+STEP_SCALES = (1.0, 0.5, 0.25)  # tried in turn along a step before the damping is raised
+SMALL_STEPS = 2  # stop after this many consecutive steps lowering the cost by < tolerance
+
+
+@dataclass
+class _Linear:
+    """The Gauss-Newton model of the cost about one point, with the floor term kept apart: its
+    rows are active only where a body is (predicted) below the floor, which the step decides."""
+
+    H: torch.Tensor  # (T, 75, 75) per-frame J^T J of every other term
+    g: torch.Tensor  # (T, 75) their gradient J^T r, plus the smoothness gradient S v
+    low: torch.Tensor  # (T, 24) lowest geometry height of each body [m]
+    low_jac: torch.Tensor  # (T, 24, 75) its Jacobian
+
+
+def _point_jacobian(points, axes, moments, mask, out) -> None:
+    """Jacobians (T,K,3,75) of points (T,K,3) fixed to bodies, written into ``out``.
+
+    The root position moves every point by itself; rotational unknown i (world axis ``u_i``
+    through the pivot ``p_i``, moment ``m_i = u_i x p_i``) moves a point x of its subtree
+    (``mask`` (K,1,72)) by ``u_i x (x - p_i) = -(x x u_i + m_i)``.
+    """
+    T, K = points.shape[:2]
+    out[..., :3] = torch.eye(3, dtype=points.dtype)
+    x_cross_u = torch.bmm(skew(points).reshape(T, 3 * K, 3), axes.transpose(1, 2))
+    rot = out[..., 3:]
+    torch.add(x_cross_u.view(T, K, 3, -1), moments.transpose(1, 2)[:, None], out=rot)
+    rot.mul_(-mask)
+
+
+def _height_jacobian(points, axes, moments, mask) -> torch.Tensor:
+    """Jacobians (T,K,75) of the heights of points (T,K,3); ``mask`` (K,72) as above."""
+    T, K = points.shape[:2]
+    out = torch.empty(T, K, NV_FIT, dtype=points.dtype)
+    out[..., :3] = torch.tensor([0.0, 0.0, 1.0], dtype=points.dtype)
+    # (u_i x x)_z - m_iz = u_x x_y - u_y x_x - m_z
+    u, m, x = axes.transpose(1, 2)[:, None], moments[:, None, :, 2], points[..., None]
+    rot = out[..., 3:]
+    torch.mul(u[:, :, 0], x[:, :, 1], out=rot)
+    rot.addcmul_(u[:, :, 1], x[:, :, 0], value=-1.0).sub_(m).mul_(mask)
+    return out
+
 
 class _Problem:
     """Per-frame weighted residuals r_t and their analytic Jacobians; smoothness across frames.
@@ -474,6 +541,7 @@ class _Problem:
                 rot_w[:, bi[b]] *= fade
         self.rot_sw = torch.tensor(np.sqrt(rot_w), dtype=dt)[..., None, None]
         self.foot_body = [bi[b] for b, _ in FOOT_POINTS]
+        self.foot_kp = [self.kp_body.index(b) for b in self.foot_body]
         planted = scaled.planted.astype(np.float64)
         self.ph_sw = torch.tensor(planted * np.sqrt(w.plant_height), dtype=dt)
         pin, xy_mask = contact_pins(scaled)
@@ -505,15 +573,18 @@ class _Problem:
         for b in range(nb - 1, 0, -1):
             sub[humanoid.PARENTS[b]] |= sub[b]
         self.subtree = torch.tensor(sub[self.pivot], dtype=dt)  # (72, 24)
+        self.moved_by = self.subtree.T.contiguous()  # (24, 72): body b moves with unknown i
         self.rot_ws = self.subtree * torch.tensor(rot_w, dtype=dt)[:, None]  # (T, 72, 24)
-        self.rot_sws = self.rot_ws @ self.subtree.T  # (T, 72, 72): sum_b w_tb S_ib S_jb
+        # (T, 72, 72): 2 sum_b w_tb S_ib S_jb, the rotation term's weights (see linearize)
+        self.rot_sws2 = 2.0 * (self.rot_ws @ self.subtree.T)
 
     def residuals(self, v, root_rot, with_jacobian: bool = False):
+        """The weighted residuals by term; with_jacobian: also the Gauss-Newton H and g (no
+        smoothness) with the floor rows of the bodies now below the floor."""
         fk, T = self.fk, v.shape[0]
         root_pos, hinge = v[:, :3], v[:, 6:]
         pos, rot = fk(root_pos, root_rot, hinge)
-        gpos, grot = fk.geoms(pos, rot)
-        low = gpos[..., 2] - (grot[..., 2, :].abs() * fk.geom_half).sum(-1) - fk.geom_radius
+        _, low = fk.lowest_points(pos, rot)
         fb = self.foot_body
         res = {
             "keypoint": ((pos[:, self.kp_body] - self.kp_tgt) * self.kp_sw).reshape(T, -1),
@@ -526,52 +597,45 @@ class _Problem:
         }
         if not with_jacobian:
             return res
-        # world axes of the rotational unknowns
+        lin = self.linearize(v, root_rot)
+        H, g = self.with_floor(lin, lin.low < 0)
+        return res, H, g - self.smooth_apply(v)
+
+    def linearize(self, v, root_rot) -> _Linear:
+        fk, T = self.fk, v.shape[0]
+        hinge = v[:, 6:]
+        pos, rot = fk(v[:, :3], root_rot, hinge)
+        lowest, low = fk.lowest_points(pos, rot)
+        # world axes of the rotational unknowns, and their moments about the origin
         nh = humanoid.NUM_BODIES - 1
         rp = rot[:, list(humanoid.PARENTS[1:])]  # (T, 23, 3, 3)
-        alpha = hinge.reshape(T, nh, 3)[..., 0]
-        rx_ey = torch.stack([torch.zeros_like(alpha), torch.cos(alpha), torch.sin(alpha)], -1)
-        u_a = rp[..., :, 0]
-        u_b = torch.einsum("tbij,tbj->tbi", rp, rx_ey)
-        u_c = rot[:, 1:, :, 2]
-        U = torch.cat(
-            [root_rot.transpose(1, 2), torch.stack([u_a, u_b, u_c], 2).reshape(T, 3 * nh, 3)], 1
-        )  # (T, 72, 3)
-        P = pos[:, self.pivot]  # (T, 72, 3)
-        S = self.subtree[None, :, :, None]  # (1, 72, 24, 1)
-        Ue = U[:, :, None, :].expand(T, U.shape[1], humanoid.NUM_BODIES, 3)
-        dpos = S * torch.cross(Ue, pos[:, None] - P[:, :, None], dim=-1)  # (T, 72, 24, 3)
-        dgpos_z = S[..., 0] * torch.cross(Ue, gpos[:, None] - P[:, :, None], dim=-1)[..., 2]
-        G = grot[:, None]  # (T, 1, 24, 3, 3)
-        dg_row2 = U[:, :, None, None, 0] * G[..., 1, :] - U[:, :, None, None, 1] * G[..., 0, :]
-        dlow = dgpos_z - (torch.sign(G[..., 2, :]) * dg_row2 * fk.geom_half).sum(-1) * S[..., 0]
-        eye = torch.eye(3, dtype=self.dtype)
-
-        def pos_jac(bodies, dims=3):
-            k = len(bodies)
-            jp = eye[:dims].expand(T, k, dims, 3)
-            jr = dpos[:, :, bodies, :dims].permute(0, 2, 3, 1)
-            return torch.cat([jp, jr], -1)  # (T, k, dims, 75)
-
-        def low_jac(bodies):
-            k = len(bodies)
-            jp = torch.zeros(T, k, 3, dtype=self.dtype)
-            jp[..., 2] = 1.0
-            return torch.cat([jp, dlow[:, :, bodies].permute(0, 2, 1)], -1)  # (T, k, 75)
-
-        # Residuals other than rotation and limit: an explicit Jacobian (T, R, 75).
-        jac = {
-            "keypoint": (pos_jac(self.kp_body) * self.kp_sw[..., None]).reshape(T, -1, NV_FIT),
-            "plant_height": low_jac(fb) * self.ph_sw[..., None],
-            "plant_xy": (pos_jac(fb, 2) * self.pxy_sw[..., None]).reshape(T, -1, NV_FIT),
-            "floor": -low_jac(list(range(humanoid.NUM_BODIES)))
-            * ((low < 0) * self.floor_sw)[..., None],
-        }
-        J = torch.cat(list(jac.values()), 1)
-        r = torch.cat([res[k] for k in jac], -1)
+        alpha = hinge.reshape(T, nh, 3)[..., :1]
+        u_b = rp[..., 1] * torch.cos(alpha) + rp[..., 2] * torch.sin(alpha)
+        hinge_axes = torch.stack([rp[..., 0], u_b, rot[:, 1:, :, 2]], 2).reshape(T, 3 * nh, 3)
+        U = torch.cat([root_rot.transpose(1, 2), hinge_axes], 1)  # (T, 72, 3)
+        moments = torch.cross(U, pos[:, self.pivot], dim=-1)
+        low_jac = _height_jacobian(lowest, U, moments, self.moved_by)  # (T, 24, 75)
+        # rows: keypoints (K x 3), plant heights (4), plant xy (4 x 2)
+        fb, K, F = self.foot_body, len(self.kp_body), len(self.foot_body)
+        J = torch.empty(T, 3 * K + 3 * F, NV_FIT, dtype=self.dtype)
+        kp_jac = J[:, : 3 * K].view(T, K, 3, NV_FIT)
+        _point_jacobian(pos[:, self.kp_body], U, moments, self.moved_by[self.kp_body, None], kp_jac)
+        J[:, 3 * K + F :] = (kp_jac[:, self.foot_kp, :2] * self.pxy_sw[..., None]).reshape(
+            T, 2 * F, NV_FIT
+        )
+        kp_jac.mul_(self.kp_sw[..., None])
+        J[:, 3 * K : 3 * K + F] = low_jac[:, fb] * self.ph_sw[..., None]
+        r = torch.cat(
+            [
+                ((pos[:, self.kp_body] - self.kp_tgt) * self.kp_sw).reshape(T, -1),
+                low[:, fb] * self.ph_sw,
+                ((pos[:, fb, :2] - self.pin) * self.pxy_sw).reshape(T, -1),
+            ],
+            -1,
+        )
         Jt = J.transpose(1, 2)
-        H = Jt @ J
-        g = (Jt @ r[..., None])[..., 0]
+        H = torch.bmm(Jt, J)
+        g = torch.bmm(Jt, r[..., None])[..., 0]
         # Rotation term in closed form: d(R_b)/d(theta_i) = [u_i]x R_b, so with orthonormal R_b
         # <[u_i]x R_b, [u_j]x R_b> = 2 u_i.u_j and <[u_i]x R_b, R_b - G_b> = -u_i . ax(G_b R_b^T).
         n = self.rot_tgt @ rot.transpose(-1, -2)
@@ -579,16 +643,42 @@ class _Problem:
             [n[..., 2, 1] - n[..., 1, 2], n[..., 0, 2] - n[..., 2, 0], n[..., 1, 0] - n[..., 0, 1]],
             -1,
         )  # (T, 24, 3)
-        H[:, 3:, 3:] += 2 * (U @ U.transpose(1, 2)) * self.rot_sws
-        g[:, 3:] -= (U * torch.einsum("tib,tbk->tik", self.rot_ws, ax)).sum(-1)
-        # hinge limits: diagonal
+        H[:, 3:, 3:].addcmul_(torch.bmm(U, U.transpose(1, 2)), self.rot_sws2)
+        g[:, 3:] -= (U * torch.bmm(self.rot_ws, ax)).sum(-1)
+        # hinge limits and the prior: diagonal
         active = (hinge.abs() > self.lim) * torch.sign(hinge) * self.limit_sw
-        idx = 6 + torch.arange(humanoid.NUM_DOF)
-        H[:, idx, idx] += active**2
-        g[:, 6:] += active * res["limit"]
-        H[:, idx, idx] += self.prior_w
+        hinge_diag = torch.diagonal(H, dim1=1, dim2=2)[:, 6:]
+        hinge_diag += active**2 + self.prior_w
+        g[:, 6:] += active * torch.relu(hinge.abs() - self.lim) * self.limit_sw
         g[:, 6:] += self.prior_w * (hinge - self.hinge0)
-        return res, H, g
+        return _Linear(H=H, g=g + self.smooth_apply(v), low=low, low_jac=low_jac)
+
+    def with_floor(self, lin: _Linear, active, frames=None):
+        """H and g of the model with the floor rows of the ``active`` (T,24) bodies, for all
+        frames or only the given ones."""
+        H, g, low, low_jac = lin.H, lin.g, lin.low, lin.low_jac
+        if frames is not None:
+            H, g, low, low_jac = H[frames], g[frames], low[frames], low_jac[frames]
+            active = active[frames]
+        rows = low_jac * (active * self.floor_sw)[..., None]
+        H = torch.baddbmm(H, rows.transpose(1, 2), rows)
+        g = g + (rows * (low * self.floor_sw)[..., None]).sum(1)
+        return H, g
+
+    def model_decrease(self, lin: _Linear, dv):
+        """The cost decrease that the model predicts for the step ``s * dv``, as a function of
+        s, with the floor term exact (piecewise); and the predicted heights at s = 1."""
+        fs2 = self.floor_sw**2
+        gd = float((lin.g * dv).sum())
+        dHd = float((dv * (torch.bmm(lin.H, dv[..., None])[..., 0] + self.smooth_apply(dv))).sum())
+        dlow = torch.bmm(lin.low_jac, dv[..., None])[..., 0]
+        floor_now = fs2 * float((torch.relu(-lin.low) ** 2).sum())
+
+        def decrease(s: float) -> float:
+            floor = fs2 * float((torch.relu(-(lin.low + s * dlow)) ** 2).sum())
+            return -(s * gd + 0.5 * s * s * dHd + floor - floor_now)
+
+        return decrease, lin.low + dlow
 
     def smooth_apply(self, x: torch.Tensor) -> torch.Tensor:
         """S x for S = D2^T W D2 (second differences over time, per unknown)."""
@@ -615,25 +705,106 @@ class _Problem:
         return out
 
 
-def _pcg(apply_A, b, precond, iters: int = 100, rtol: float = 1e-4):
-    x = torch.zeros_like(b)
-    r = b.clone()
-    z = precond(r)
-    p = z.clone()
-    rz = (r * z).sum()
-    b_norm = float(b.norm()) or 1.0
-    for _ in range(iters):
-        Ap = apply_A(p)
-        alpha = rz / (p * Ap).sum()
-        x += alpha * p
-        r -= alpha * Ap
-        if float(r.norm()) < rtol * b_norm:
+class _DampedSystem:
+    """The LM system (blockdiag(H) + S + D) x = b, D = lam (diag(H) + diag(S)) (Marquardt).
+
+    Solved by conjugate gradients preconditioned with the inverse of each frame's own block
+    M_t = H_t + diag(S)_t + D_t, in Eisenstat's form: with A = M + E (E: the smoothness coupling
+    between frames), A z = r + E z for z = M^-1 r, so an iteration costs one block product.
+    """
+
+    def __init__(self, prob: _Problem, H, lam: float):
+        """``H`` (T,75,75) is taken over: its blocks become the M_t."""
+        self.prob, self.lam = prob, lam
+        self.sdiag = prob.smooth_diag()
+        self.blocks = H
+        self.block_inv = self._damp_and_invert(H, self.sdiag)
+
+    def _damp_and_invert(self, H, sdiag):
+        """Turns the blocks H (F,75,75) into the M_t in place; returns their inverses."""
+        diag = torch.diagonal(H, dim1=1, dim2=2)
+        scale = diag + sdiag + 1e-6
+        diag.add_(sdiag + self.lam * scale)
+        chol, info = torch.linalg.cholesky_ex(H.mT)  # symmetric: the column-major view
+        extra = 1e-5
+        while bool(info.any()):  # rounding left a block indefinite: damp those blocks more
+            bad = info > 0
+            H[bad] += torch.diag_embed(extra * scale[bad])
+            chol[bad], info[bad] = torch.linalg.cholesky_ex(H[bad])
+            extra *= 10.0
+        return torch.cholesky_inverse(chol)
+
+    def update(self, frames, H_frames) -> None:
+        """New blocks for some frames (after a change of the floor's active set)."""
+        self.block_inv[frames] = self._damp_and_invert(H_frames, self.sdiag[frames])
+        self.blocks[frames] = H_frames
+
+    def coupling(self, x):
+        """E x: the smoothness coupling between frames."""
+        return self.prob.smooth_apply(x) - self.sdiag * x
+
+    def apply(self, x):
+        return (self.blocks @ x[..., None])[..., 0] + self.coupling(x)
+
+    def solve(self, b, x0=None, rtol: float = PCG_RTOL, iterations: int = PCG_ITERATIONS):
+        """An approximate solution, from x0 (or 0), and the number of block products spent."""
+
+        def precond(r):
+            return (self.block_inv @ r[..., None])[..., 0]
+
+        x = torch.zeros_like(b) if x0 is None else x0.clone()
+        r = b.clone() if x0 is None else b - self.apply(x)
+        products = 0 if x0 is None else 1
+        b_norm = float(b.norm()) or 1.0
+        p = Ap = None
+        rz = 0.0
+        for _ in range(iterations):
+            if float(r.norm()) < rtol * b_norm:
+                break
+            z = precond(r)
+            products += 1
+            rz, rz_old = float((r * z).sum()), rz
+            if p is None:
+                p, Ap = z, r + self.coupling(z)
+            else:
+                beta = rz / rz_old
+                Ap = r + self.coupling(z) + beta * Ap  # A (z + beta p), as A z = r + E z
+                p = z + beta * p
+            alpha = rz / float((p * Ap).sum())
+            x.add_(p, alpha=alpha)
+            r.sub_(Ap, alpha=alpha)
+        return x, products
+
+
+def _lm_step(prob: _Problem, lin: _Linear, lam: float, dv0, counts: dict):
+    """The step for damping lam and the model's predicted decrease along it (a function of the
+    step's scale).
+
+    The floor's active set (bodies whose floor rows are in the model) starts as the bodies
+    below the floor and is updated to those the step puts below it (primal-dual active set),
+    while a step puts new bodies deeper than ACTIVE_SET_SLACK; of the steps tried, the one
+    with the largest predicted decrease is returned.
+    """
+    active = lin.low < 0
+    H, g = prob.with_floor(lin, active)
+    system = _DampedSystem(prob, H, lam)
+    dv, best = dv0, None
+    for _ in range(ACTIVE_SET_SOLVES):
+        dv, n = system.solve(-g, dv)
+        counts["linear_solves"] += 1
+        counts["block_products"] += n
+        decrease, low_new = prob.model_decrease(lin, dv)
+        if best is None or decrease(1.0) > best[1](1.0):
+            best = (dv, decrease)
+        if not ((low_new < -ACTIVE_SET_SLACK) & ~active).any():
             break
-        z = precond(r)
-        rz_new = (r * z).sum()
-        p = z + (rz_new / rz) * p
-        rz = rz_new
-    return x
+        new_active = low_new < 0
+        frames = torch.nonzero((new_active != active).any(1))[:, 0]
+        active = new_active
+        H_frames, g_frames = prob.with_floor(lin, active, frames)
+        system.update(frames, H_frames)
+        g[frames] = g_frames
+    return best
 
 
 def fit(
@@ -647,8 +818,12 @@ def fit(
     """Levenberg-Marquardt over all frames at once.
 
     Each step solves (J^T J + S + lambda D) dv = -(J^T r + S v), where J^T J is block-diagonal
-    (one 75x75 block per frame) and S is the second-difference smoothness coupling frames; the
-    system is solved by conjugate gradients preconditioned with the per-frame blocks.
+    (one 75x75 block per frame) and S is the second-difference smoothness coupling frames. The
+    floor rows in J^T J are those of the bodies the step itself puts below the floor (an
+    active-set iteration, :func:`_lm_step`): without them a step pushes bodies resting near the
+    floor into it and gets rejected, over and over. The system is solved roughly (truncated
+    preconditioned conjugate gradients, :class:`_DampedSystem`); a step that does not lower the
+    cost is tried at half and a quarter length before the damping is raised.
     """
     threads = torch.get_num_threads()
     # Hundreds of small batched ops: one thread is several times faster than two or more, and
@@ -661,7 +836,7 @@ def fit(
 
 
 def _fit(scaled, root_rot0, hinge0, glob_rot, fk, w: FitWeights) -> tuple[np.ndarray, dict]:
-    prob = _Problem(scaled, hinge0, glob_rot, fk, w)
+    prob = _Problem(scaled, hinge0, glob_rot, fk.astype(FIT_DTYPE), w)
     T = prob.T
     v = torch.zeros(T, NV_FIT, dtype=prob.dtype)
     v[:, :3] = torch.tensor(scaled.joint(KEYPOINT_MAP["Pelvis"][0]))
@@ -671,47 +846,39 @@ def _fit(scaled, root_rot0, hinge0, glob_rot, fk, w: FitWeights) -> tuple[np.nda
     start = prob.cost_terms(v, root_rot)
     cost = sum(start.values())
     lam, nu = 1e-2, 2.0
-    sdiag = prob.smooth_diag()
-    steps = rejected = 0
+    counts = {"steps": 0, "rejected_steps": 0, "linear_solves": 0, "block_products": 0}
+    dv_prev, small = None, 0
     for _ in range(w.iterations):
-        _, H, g = prob.residuals(v, root_rot, with_jacobian=True)
-        g = g + prob.smooth_apply(v)
-        hdiag = torch.diagonal(H, dim1=1, dim2=2) + sdiag
-        done = False
-        while True:
-            damp = lam * (hdiag + 1e-6)
-            # block-Jacobi preconditioner: the inverse of each frame's own block
-            Minv = torch.cholesky_inverse(torch.linalg.cholesky(H + torch.diag_embed(sdiag + damp)))
-
-            def precond(x, Minv=Minv):
-                return (Minv @ x[..., None])[..., 0]
-
-            def apply_A(x, damp=damp, H=H):
-                return (H @ x[..., None])[..., 0] + prob.smooth_apply(x) + damp * x
-
-            dv = _pcg(apply_A, -g, precond)
-            new_v = v + dv
-            new_rot = root_rot @ axis_angle_to_matrix(dv[:, 3:6])
-            new_cost = sum(prob.cost_terms(new_v, new_rot).values())
-            # gain ratio against the (undamped) quadratic model (Nielsen's damping update)
-            predicted = -float((g * dv).sum() + 0.5 * (dv * (apply_A(dv) - damp * dv)).sum())
-            rho = (cost - new_cost) / max(predicted, 1e-300)
-            if new_cost < cost and rho > 0:
-                lam *= max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
-                nu = 2.0
-                break
-            rejected += 1
-            lam *= nu
-            nu *= 2.0
-            if lam > 1e8:
-                done = True
-                break
-        if done:
+        lin = prob.linearize(v, root_rot)
+        accepted = None
+        while accepted is None and lam <= 1e8:
+            dv, decrease = _lm_step(prob, lin, lam, dv_prev, counts)
+            for s in STEP_SCALES:
+                predicted = decrease(s)
+                if predicted <= 0:
+                    continue
+                new_v = v + s * dv
+                new_rot = root_rot @ axis_angle_to_matrix(s * dv[:, 3:6])
+                new_cost = sum(prob.cost_terms(new_v, new_rot).values())
+                if new_cost < cost:
+                    accepted = s, new_v, new_rot, new_cost, (cost - new_cost) / predicted
+                    break
+            if accepted is None:
+                counts["rejected_steps"] += 1
+                lam *= nu
+                nu *= 2.0
+        if accepted is None:
             break
-        steps += 1
-        rel = (cost - new_cost) / max(cost, 1e-12)
-        v, root_rot, cost = new_v, new_rot, new_cost
-        if rel < w.tolerance:
+        s, v, root_rot, new_cost, rho = accepted
+        # gain ratio against the (undamped) model: Nielsen's damping update on a full step; a
+        # shortened step says the model reached too far
+        lam *= max(1.0 / 3.0, 1.0 - (2.0 * min(rho, 1.0) - 1.0) ** 3) if s == 1.0 else 1.0 / s
+        nu = 2.0
+        dv_prev = s * dv
+        counts["steps"] += 1
+        small = small + 1 if cost - new_cost < w.tolerance * cost else 0
+        cost = new_cost
+        if small >= SMALL_STEPS:
             break
     final = prob.cost_terms(v, root_rot)
     qpos = np.zeros((T, humanoid.NQ))
@@ -719,11 +886,10 @@ def _fit(scaled, root_rot0, hinge0, glob_rot, fk, w: FitWeights) -> tuple[np.nda
     qpos[:, 3:7] = matrix_to_quat(root_rot).numpy()
     qpos[:, 7:] = v[:, 6:].numpy()
     info = {
-        "solver": "Levenberg-Marquardt, PCG inner solve",
+        "solver": "Levenberg-Marquardt with floor active-set steps, truncated block-Jacobi PCG",
         "cost_start": {k: round(x, 8) for k, x in start.items()},
         "cost_final": {k: round(x, 8) for k, x in final.items()},
-        "steps": steps,
-        "rejected_steps": rejected,
+        **counts,
         "seconds": round(time.perf_counter() - t0, 2),
     }
     return qpos, info
