@@ -468,6 +468,16 @@ SMALL_STEPS = 2  # stop after this many consecutive steps lowering the cost by <
 
 
 @dataclass
+class _Pose:
+    """The humanoid's kinematics at one iterate."""
+
+    pos: torch.Tensor  # (T, 24, 3) body origins
+    rot: torch.Tensor  # (T, 24, 3, 3) body rotations
+    lowest: torch.Tensor  # (T, 24, 3) lowest point of each body's geom
+    low: torch.Tensor  # (T, 24) its height above the floor (capsule radius included)
+
+
+@dataclass
 class _Linear:
     """The Gauss-Newton model of the cost about one point, with the floor term kept apart: its
     rows are active only where a body is (predicted) below the floor, which the step decides."""
@@ -526,6 +536,7 @@ class _Problem:
         )
         kp_w = np.array([wt for _, wt in KEYPOINT_MAP.values()]) * w.keypoint
         self.kp_sw = torch.tensor(np.sqrt(kp_w), dtype=dt)[:, None]
+        self.kp_w = torch.tensor(kp_w, dtype=dt)[:, None]
         self.rot_tgt = torch.tensor(glob_rot, dtype=dt)
         rot_w = np.array(
             [ROT_BODY_WEIGHT.get(b, DEFAULT_ROT_BODY_WEIGHT) for b in humanoid.BODY_NAMES]
@@ -542,6 +553,8 @@ class _Problem:
         self.rot_sw = torch.tensor(np.sqrt(rot_w), dtype=dt)[..., None, None]
         self.foot_body = [bi[b] for b, _ in FOOT_POINTS]
         self.foot_kp = [self.kp_body.index(b) for b in self.foot_body]
+        # the bodies of the points that gradient() sums forces at
+        self.gradient_bodies = self.kp_body + 2 * self.foot_body
         planted = scaled.planted.astype(np.float64)
         self.ph_sw = torch.tensor(planted * np.sqrt(w.plant_height), dtype=dt)
         pin, xy_mask = contact_pins(scaled)
@@ -578,14 +591,16 @@ class _Problem:
         # (T, 72, 72): 2 sum_b w_tb S_ib S_jb, the rotation term's weights (see linearize)
         self.rot_sws2 = 2.0 * (self.rot_ws @ self.subtree.T)
 
-    def residuals(self, v, root_rot, with_jacobian: bool = False):
+    def kinematics(self, v, root_rot) -> _Pose:
+        pos, rot = self.fk(v[:, :3], root_rot, v[:, 6:])
+        return _Pose(pos, rot, *self.fk.lowest_points(pos, rot))
+
+    def residuals(self, v, root_rot, with_jacobian: bool = False, pose: _Pose | None = None):
         """The weighted residuals by term; with_jacobian: also the Gauss-Newton H and g (no
         smoothness) with the floor rows of the bodies now below the floor."""
-        fk, T = self.fk, v.shape[0]
-        root_pos, hinge = v[:, :3], v[:, 6:]
-        pos, rot = fk(root_pos, root_rot, hinge)
-        _, low = fk.lowest_points(pos, rot)
-        fb = self.foot_body
+        T, hinge, fb = len(v), v[:, 6:], self.foot_body
+        pose = pose or self.kinematics(v, root_rot)
+        pos, rot, low = pose.pos, pose.rot, pose.low
         res = {
             "keypoint": ((pos[:, self.kp_body] - self.kp_tgt) * self.kp_sw).reshape(T, -1),
             "rotation": ((rot - self.rot_tgt) * self.rot_sw).reshape(T, -1),
@@ -601,57 +616,70 @@ class _Problem:
         H, g = self.with_floor(lin, lin.low < 0)
         return res, H, g - self.smooth_apply(v)
 
-    def linearize(self, v, root_rot) -> _Linear:
-        fk, T = self.fk, v.shape[0]
-        hinge = v[:, 6:]
-        pos, rot = fk(v[:, :3], root_rot, hinge)
-        lowest, low = fk.lowest_points(pos, rot)
-        # world axes of the rotational unknowns, and their moments about the origin
-        nh = humanoid.NUM_BODIES - 1
-        rp = rot[:, list(humanoid.PARENTS[1:])]  # (T, 23, 3, 3)
-        alpha = hinge.reshape(T, nh, 3)[..., :1]
+    def _axes(self, pose: _Pose, v, root_rot):
+        """World axes (T,72,3) of the rotational unknowns and their moments about the origin."""
+        T, nh = len(v), humanoid.NUM_BODIES - 1
+        rp = pose.rot[:, list(humanoid.PARENTS[1:])]  # (T, 23, 3, 3)
+        alpha = v[:, 6:].reshape(T, nh, 3)[..., :1]
         u_b = rp[..., 1] * torch.cos(alpha) + rp[..., 2] * torch.sin(alpha)
-        hinge_axes = torch.stack([rp[..., 0], u_b, rot[:, 1:, :, 2]], 2).reshape(T, 3 * nh, 3)
-        U = torch.cat([root_rot.transpose(1, 2), hinge_axes], 1)  # (T, 72, 3)
-        moments = torch.cross(U, pos[:, self.pivot], dim=-1)
-        low_jac = _height_jacobian(lowest, U, moments, self.moved_by)  # (T, 24, 75)
+        hinge_axes = torch.stack([rp[..., 0], u_b, pose.rot[:, 1:, :, 2]], 2).reshape(T, -1, 3)
+        axes = torch.cat([root_rot.transpose(1, 2), hinge_axes], 1)
+        return axes, torch.cross(axes, pose.pos[:, self.pivot], dim=-1)
+
+    def gradient(self, pose: _Pose, axes, moments, v) -> torch.Tensor:
+        """J^T r of every term but the floor, plus the smoothness gradient S v (T, 75).
+
+        The point terms are summed as forces f at points x: the root position gets sum f, a
+        rotational unknown i gets u_i . sum over its subtree of (x - p_i) x f.
+        """
+        fb, hinge, K, F = self.foot_body, v[:, 6:], len(self.kp_body), len(self.foot_body)
+        points = torch.cat([pose.pos[:, self.kp_body], pose.pos[:, fb], pose.lowest[:, fb]], 1)
+        forces = torch.zeros_like(points)
+        forces[:, :K] = (points[:, :K] - self.kp_tgt) * self.kp_w
+        forces[:, K : K + F, :2] = (pose.pos[:, fb, :2] - self.pin) * self.pxy_sw**2
+        forces[:, K + F :, 2] = pose.low[:, fb] * self.ph_sw**2
+        mask = self.subtree[:, self.gradient_bodies]  # (72, P)
+        force_sum = torch.matmul(mask, forces)  # (T, 72, 3)
+        torque_sum = torch.matmul(mask, torch.cross(points, forces, dim=-1))
+        g = torch.empty(len(v), NV_FIT, dtype=self.dtype)
+        g[:, :3] = forces.sum(1)
+        g[:, 3:] = (axes * torque_sum).sum(-1) - (moments * force_sum).sum(-1)
+        # rotation term: <[u_i]x R_b, R_b - G_b> = -u_i . ax(G_b R_b^T) (see linearize)
+        n = self.rot_tgt @ pose.rot.transpose(-1, -2)
+        ax = torch.stack(
+            [n[..., 2, 1] - n[..., 1, 2], n[..., 0, 2] - n[..., 2, 0], n[..., 1, 0] - n[..., 0, 1]],
+            -1,
+        )  # (T, 24, 3)
+        g[:, 3:] -= (axes * torch.bmm(self.rot_ws, ax)).sum(-1)
+        over = torch.relu(hinge.abs() - self.lim) * torch.sign(hinge)
+        g[:, 6:] += self.limit_sw**2 * over + self.prior_w * (hinge - self.hinge0)
+        return g + self.smooth_apply(v)
+
+    def linearize(self, v, root_rot, pose: _Pose | None = None) -> _Linear:
+        pose = pose or self.kinematics(v, root_rot)
+        U, moments = self._axes(pose, v, root_rot)
+        T, hinge = len(v), v[:, 6:]
+        low_jac = _height_jacobian(pose.lowest, U, moments, self.moved_by)  # (T, 24, 75)
         # rows: keypoints (K x 3), plant heights (4), plant xy (4 x 2)
         fb, K, F = self.foot_body, len(self.kp_body), len(self.foot_body)
         J = torch.empty(T, 3 * K + 3 * F, NV_FIT, dtype=self.dtype)
         kp_jac = J[:, : 3 * K].view(T, K, 3, NV_FIT)
-        _point_jacobian(pos[:, self.kp_body], U, moments, self.moved_by[self.kp_body, None], kp_jac)
+        kp_mask = self.moved_by[self.kp_body, None]
+        _point_jacobian(pose.pos[:, self.kp_body], U, moments, kp_mask, kp_jac)
         J[:, 3 * K + F :] = (kp_jac[:, self.foot_kp, :2] * self.pxy_sw[..., None]).reshape(
             T, 2 * F, NV_FIT
         )
         kp_jac.mul_(self.kp_sw[..., None])
         J[:, 3 * K : 3 * K + F] = low_jac[:, fb] * self.ph_sw[..., None]
-        r = torch.cat(
-            [
-                ((pos[:, self.kp_body] - self.kp_tgt) * self.kp_sw).reshape(T, -1),
-                low[:, fb] * self.ph_sw,
-                ((pos[:, fb, :2] - self.pin) * self.pxy_sw).reshape(T, -1),
-            ],
-            -1,
-        )
-        Jt = J.transpose(1, 2)
-        H = torch.bmm(Jt, J)
-        g = torch.bmm(Jt, r[..., None])[..., 0]
+        H = torch.bmm(J.transpose(1, 2), J)
         # Rotation term in closed form: d(R_b)/d(theta_i) = [u_i]x R_b, so with orthonormal R_b
         # <[u_i]x R_b, [u_j]x R_b> = 2 u_i.u_j and <[u_i]x R_b, R_b - G_b> = -u_i . ax(G_b R_b^T).
-        n = self.rot_tgt @ rot.transpose(-1, -2)
-        ax = torch.stack(
-            [n[..., 2, 1] - n[..., 1, 2], n[..., 0, 2] - n[..., 2, 0], n[..., 1, 0] - n[..., 0, 1]],
-            -1,
-        )  # (T, 24, 3)
         H[:, 3:, 3:].addcmul_(torch.bmm(U, U.transpose(1, 2)), self.rot_sws2)
-        g[:, 3:] -= (U * torch.bmm(self.rot_ws, ax)).sum(-1)
         # hinge limits and the prior: diagonal
-        active = (hinge.abs() > self.lim) * torch.sign(hinge) * self.limit_sw
-        hinge_diag = torch.diagonal(H, dim1=1, dim2=2)[:, 6:]
-        hinge_diag += active**2 + self.prior_w
-        g[:, 6:] += active * torch.relu(hinge.abs() - self.lim) * self.limit_sw
-        g[:, 6:] += self.prior_w * (hinge - self.hinge0)
-        return _Linear(H=H, g=g + self.smooth_apply(v), low=low, low_jac=low_jac)
+        over = (hinge.abs() > self.lim).to(self.dtype)
+        torch.diagonal(H, dim1=1, dim2=2)[:, 6:].add_(self.limit_sw**2 * over + self.prior_w)
+        g = self.gradient(pose, U, moments, v)
+        return _Linear(H=H, g=g, low=pose.low, low_jac=low_jac)
 
     def with_floor(self, lin: _Linear, active, frames=None):
         """H and g of the model with the floor rows of the ``active`` (T,24) bodies, for all
@@ -661,9 +689,8 @@ class _Problem:
             H, g, low, low_jac = H[frames], g[frames], low[frames], low_jac[frames]
             active = active[frames]
         rows = low_jac * (active * self.floor_sw)[..., None]
-        H = torch.baddbmm(H, rows.transpose(1, 2), rows)
         g = g + (rows * (low * self.floor_sw)[..., None]).sum(1)
-        return H, g
+        return torch.baddbmm(H, rows.transpose(1, 2), rows), g
 
     def model_decrease(self, lin: _Linear, dv):
         """The cost decrease that the model predicts for the step ``s * dv``, as a function of
@@ -699,8 +726,9 @@ class _Problem:
                 c[off : T - 2 + off] += k
         return c[:, None] * self.smooth_w
 
-    def cost_terms(self, v, root_rot) -> dict[str, float]:
-        out = {k: float((r**2).sum()) for k, r in self.residuals(v, root_rot).items()}
+    def cost_terms(self, v, root_rot, pose: _Pose | None = None) -> dict[str, float]:
+        res = self.residuals(v, root_rot, pose=pose)
+        out = {k: float((r**2).sum()) for k, r in res.items()}
         out["smooth"] = float((v * self.smooth_apply(v)).sum())
         return out
 
@@ -718,10 +746,10 @@ class _DampedSystem:
         self.prob, self.lam = prob, lam
         self.sdiag = prob.smooth_diag()
         self.blocks = H
-        self.block_inv = self._damp_and_invert(H, self.sdiag)
+        self.chol = self._damp_and_factor(H, self.sdiag)
 
-    def _damp_and_invert(self, H, sdiag):
-        """Turns the blocks H (F,75,75) into the M_t in place; returns their inverses."""
+    def _damp_and_factor(self, H, sdiag):
+        """Turns the blocks H (F,75,75) into the M_t in place; returns their Cholesky factors."""
         diag = torch.diagonal(H, dim1=1, dim2=2)
         scale = diag + sdiag + 1e-6
         diag.add_(sdiag + self.lam * scale)
@@ -732,11 +760,11 @@ class _DampedSystem:
             H[bad] += torch.diag_embed(extra * scale[bad])
             chol[bad], info[bad] = torch.linalg.cholesky_ex(H[bad])
             extra *= 10.0
-        return torch.cholesky_inverse(chol)
+        return chol
 
     def update(self, frames, H_frames) -> None:
         """New blocks for some frames (after a change of the floor's active set)."""
-        self.block_inv[frames] = self._damp_and_invert(H_frames, self.sdiag[frames])
+        self.chol[frames] = self._damp_and_factor(H_frames, self.sdiag[frames])
         self.blocks[frames] = H_frames
 
     def coupling(self, x):
@@ -749,8 +777,9 @@ class _DampedSystem:
     def solve(self, b, x0=None, rtol: float = PCG_RTOL, iterations: int = PCG_ITERATIONS):
         """An approximate solution, from x0 (or 0), and the number of block products spent."""
 
-        def precond(r):
-            return (self.block_inv @ r[..., None])[..., 0]
+        def precond(r):  # M^-1 r by two triangular solves (cheaper than forming M^-1)
+            y = torch.linalg.solve_triangular(self.chol, r[..., None], upper=False)
+            return torch.linalg.solve_triangular(self.chol.mT, y, upper=True)[..., 0]
 
         x = torch.zeros_like(b) if x0 is None else x0.clone()
         r = b.clone() if x0 is None else b - self.apply(x)
@@ -807,6 +836,22 @@ def _lm_step(prob: _Problem, lin: _Linear, lam: float, dv0, counts: dict):
     return best
 
 
+def _line_search(prob: _Problem, v, root_rot, dv, decrease, cost: float):
+    """The first of STEP_SCALES along dv that lowers the cost: (scale, v, root_rot, cost, gain
+    ratio, pose), or None."""
+    for s in STEP_SCALES:
+        predicted = decrease(s)
+        if predicted <= 0:
+            continue
+        new_v = v + s * dv
+        new_rot = root_rot @ axis_angle_to_matrix(s * dv[:, 3:6])
+        pose = prob.kinematics(new_v, new_rot)
+        new_cost = sum(prob.cost_terms(new_v, new_rot, pose).values())
+        if new_cost < cost:
+            return s, new_v, new_rot, new_cost, (cost - new_cost) / predicted, pose
+    return None
+
+
 def fit(
     scaled: ScaledSource,
     root_rot0: np.ndarray,
@@ -846,30 +891,21 @@ def _fit(scaled, root_rot0, hinge0, glob_rot, fk, w: FitWeights) -> tuple[np.nda
     start = prob.cost_terms(v, root_rot)
     cost = sum(start.values())
     lam, nu = 1e-2, 2.0
-    counts = {"steps": 0, "rejected_steps": 0, "linear_solves": 0, "block_products": 0}
-    dv_prev, small = None, 0
+    counts = dict.fromkeys(("steps", "rejected_steps", "linear_solves", "block_products"), 0)
+    dv_prev, small, pose = None, 0, None
     for _ in range(w.iterations):
-        lin = prob.linearize(v, root_rot)
+        lin = prob.linearize(v, root_rot, pose)
         accepted = None
         while accepted is None and lam <= 1e8:
             dv, decrease = _lm_step(prob, lin, lam, dv_prev, counts)
-            for s in STEP_SCALES:
-                predicted = decrease(s)
-                if predicted <= 0:
-                    continue
-                new_v = v + s * dv
-                new_rot = root_rot @ axis_angle_to_matrix(s * dv[:, 3:6])
-                new_cost = sum(prob.cost_terms(new_v, new_rot).values())
-                if new_cost < cost:
-                    accepted = s, new_v, new_rot, new_cost, (cost - new_cost) / predicted
-                    break
+            accepted = _line_search(prob, v, root_rot, dv, decrease, cost)
             if accepted is None:
                 counts["rejected_steps"] += 1
                 lam *= nu
                 nu *= 2.0
         if accepted is None:
             break
-        s, v, root_rot, new_cost, rho = accepted
+        s, v, root_rot, new_cost, rho, pose = accepted
         # gain ratio against the (undamped) model: Nielsen's damping update on a full step; a
         # shortened step says the model reached too far
         lam *= max(1.0 / 3.0, 1.0 - (2.0 * min(rho, 1.0) - 1.0) ** 3) if s == 1.0 else 1.0 / s
