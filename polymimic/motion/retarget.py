@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import functools
 import time
 from dataclasses import dataclass
 
@@ -244,6 +245,12 @@ class TorchFK:
         return self.lowest_points(pos, rot)[1]
 
 
+@functools.cache
+def default_fk() -> TorchFK:
+    """The FK of the humanoid's default model (building one loads the model: 10+ ms)."""
+    return TorchFK()
+
+
 # --------------------------------------------------------------------------------------------
 # Source preparation
 
@@ -371,7 +378,7 @@ def scale_source(motion, fk: TorchFK | None = None) -> ScaledSource:
     and :mod:`polymimic.motion.quality` use.
     """
     _check_skeleton(motion)
-    fk = fk or TorchFK()
+    fk = fk or default_fk()
     raw_pos, raw_rot = motion.fk()
     feet = [motion.names.index(j) for _, j in FOOT_POINTS]
     gx, gy = fit_floor(raw_pos[:, feet], motion.fps)
@@ -463,6 +470,11 @@ ACTIVE_SET_SLACK = 0.002  # m: new predicted penetrations shallower than this wa
 FIT_DTYPE = torch.float32  # the fit's arithmetic: the same figures as float64, 1.6x faster
 PCG_RTOL = 0.03  # truncated inner solve: residual relative to the gradient
 PCG_ITERATIONS = 30
+# Near the optimum (the last step lowered the cost by less than TAIL_DECREASE) the steps go
+# where the model is weak, which a rougher solve misses: solve more accurately there.
+TAIL_DECREASE = 0.01
+PCG_RTOL_TAIL = 0.01
+PCG_ITERATIONS_TAIL = 60
 STEP_SCALES = (1.0, 0.5, 0.25)  # tried in turn along a step before the damping is raised
 SMALL_STEPS = 2  # stop after this many consecutive steps lowering the cost by < tolerance
 
@@ -718,6 +730,17 @@ class _Problem:
         out[:-2] += d
         return out
 
+    @functools.cached_property
+    def smooth_offdiag(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """S[t, t-1] (T-1, 75) and S[t, t-2] (T-2, 75): the couplings of S = D2^T W D2."""
+        T = self.T
+        near = torch.zeros(max(T - 1, 0), dtype=self.dtype)
+        if T >= 3:
+            near[0] = near[-1] = -2.0  # a frame at either end is in one second difference
+            near[1:-1] = -4.0
+        far = torch.ones(max(T - 2, 0), dtype=self.dtype)
+        return near[:, None] * self.smooth_w, far[:, None] * self.smooth_w
+
     def smooth_diag(self) -> torch.Tensor:
         T = self.T
         c = torch.zeros(T, dtype=self.dtype)
@@ -768,8 +791,14 @@ class _DampedSystem:
         self.blocks[frames] = H_frames
 
     def coupling(self, x):
-        """E x: the smoothness coupling between frames."""
-        return self.prob.smooth_apply(x) - self.sdiag * x
+        """E x: the smoothness coupling between frames (S without its diagonal)."""
+        near, far = self.prob.smooth_offdiag
+        out = torch.zeros_like(x)
+        out[1:].addcmul_(near, x[:-1])
+        out[:-1].addcmul_(near, x[1:])
+        out[2:].addcmul_(far, x[:-2])
+        out[:-2].addcmul_(far, x[2:])
+        return out
 
     def apply(self, x):
         return (self.blocks @ x[..., None])[..., 0] + self.coupling(x)
@@ -792,20 +821,20 @@ class _DampedSystem:
                 break
             z = precond(r)
             products += 1
-            rz, rz_old = float((r * z).sum()), rz
+            rz, rz_old = float(torch.vdot(r.view(-1), z.view(-1))), rz
             if p is None:
                 p, Ap = z, r + self.coupling(z)
             else:
                 beta = rz / rz_old
-                Ap = r + self.coupling(z) + beta * Ap  # A (z + beta p), as A z = r + E z
-                p = z + beta * p
-            alpha = rz / float((p * Ap).sum())
+                Ap.mul_(beta).add_(r).add_(self.coupling(z))  # A (z + beta p), as A z = r + E z
+                p.mul_(beta).add_(z)
+            alpha = rz / float(torch.vdot(p.view(-1), Ap.view(-1)))
             x.add_(p, alpha=alpha)
             r.sub_(Ap, alpha=alpha)
         return x, products
 
 
-def _lm_step(prob: _Problem, lin: _Linear, lam: float, dv0, counts: dict):
+def _lm_step(prob: _Problem, lin: _Linear, lam: float, dv0, counts: dict, tail: bool):
     """The step for damping lam and the model's predicted decrease along it (a function of the
     step's scale).
 
@@ -819,7 +848,7 @@ def _lm_step(prob: _Problem, lin: _Linear, lam: float, dv0, counts: dict):
     system = _DampedSystem(prob, H, lam)
     dv, best = dv0, None
     for _ in range(ACTIVE_SET_SOLVES):
-        dv, n = system.solve(-g, dv)
+        dv, n = system.solve(-g, dv, *((PCG_RTOL_TAIL, PCG_ITERATIONS_TAIL) if tail else ()))
         counts["linear_solves"] += 1
         counts["block_products"] += n
         decrease, low_new = prob.model_decrease(lin, dv)
@@ -892,12 +921,12 @@ def _fit(scaled, root_rot0, hinge0, glob_rot, fk, w: FitWeights) -> tuple[np.nda
     cost = sum(start.values())
     lam, nu = 1e-2, 2.0
     counts = dict.fromkeys(("steps", "rejected_steps", "linear_solves", "block_products"), 0)
-    dv_prev, small, pose = None, 0, None
+    dv_prev, small, pose, tail = None, 0, None, False
     for _ in range(w.iterations):
         lin = prob.linearize(v, root_rot, pose)
         accepted = None
         while accepted is None and lam <= 1e8:
-            dv, decrease = _lm_step(prob, lin, lam, dv_prev, counts)
+            dv, decrease = _lm_step(prob, lin, lam, dv_prev, counts, tail)
             accepted = _line_search(prob, v, root_rot, dv, decrease, cost)
             if accepted is None:
                 counts["rejected_steps"] += 1
@@ -913,6 +942,7 @@ def _fit(scaled, root_rot0, hinge0, glob_rot, fk, w: FitWeights) -> tuple[np.nda
         dv_prev = s * dv
         counts["steps"] += 1
         small = small + 1 if cost - new_cost < w.tolerance * cost else 0
+        tail = cost - new_cost < TAIL_DECREASE * cost
         cost = new_cost
         if small >= SMALL_STEPS:
             break
@@ -934,7 +964,7 @@ def _fit(scaled, root_rot0, hinge0, glob_rot, fk, w: FitWeights) -> tuple[np.nda
 def retarget(motion, weights: FitWeights | None = None) -> RetargetResult:
     """ACCAD BvhMotion -> SMPL humanoid qpos (T, 76), plus meta describing the method."""
     _check_skeleton(motion)
-    fk = TorchFK()
+    fk = default_fk()
     scaled = scale_source(motion, fk)
     root_rot0, hinge0 = rotation_copy(scaled.level_rot, motion.names)
     glob = _copied_rotations(scaled.level_rot, motion.names)
