@@ -13,6 +13,7 @@ from polymimic.motion.quality import check_clip, source_for
 from polymimic.rotations import axis_angle_to_matrix, quat_to_matrix
 
 WALK = SHIPPED_DATA / "raw" / "accad_female1" / "Female1_B03_Walk1.bvh"
+LIE = SHIPPED_DATA / "raw" / "accad_female1" / "Female1_A08_CrouchToLie.bvh"
 
 
 @pytest.fixture(scope="module")
@@ -49,12 +50,17 @@ def test_torch_fk_matches_mujoco(model, fk):
         np.testing.assert_allclose(low[t], lowest, atol=1e-6)
 
 
-def test_analytic_gauss_newton_matches_finite_differences(fk):
-    motion = load_bvh_motion(WALK, end_s=5 / 30)
+def _walk_problem(fk, frames: int):
+    """The fit's problem on the first frames of the walk (float64, as fk computes)."""
+    motion = load_bvh_motion(WALK, end_s=(frames - 1) / 30)
     scaled = rt.scale_source(motion, fk)
     root0, hinge0 = rt.rotation_copy(scaled.level_rot, motion.names)
     glob = rt._copied_rotations(scaled.level_rot, motion.names)
-    prob = rt._Problem(scaled, hinge0, glob, fk, rt.FitWeights())
+    return rt._Problem(scaled, hinge0, glob, fk, rt.FitWeights()), scaled, root0, hinge0
+
+
+def test_analytic_gauss_newton_matches_finite_differences(fk):
+    prob, scaled, root0, hinge0 = _walk_problem(fk, 5)
     gen = torch.Generator().manual_seed(0)
     v = torch.zeros(prob.T, rt.NV_FIT, dtype=torch.float64)
     v[:, :3] = torch.tensor(scaled.joint("Hips")) - 0.05  # some geometry below the floor
@@ -77,6 +83,42 @@ def test_analytic_gauss_newton_matches_finite_differences(fk):
     gn = (J.transpose(1, 2) @ r0[..., None])[..., 0]
     assert float((H - Hn).abs().max()) < 1e-6 * float(Hn.abs().max())
     assert float((g - gn).abs().max()) < 1e-6 * float(gn.abs().max())
+
+
+def test_damped_system_solves_the_lm_system(fk):
+    """The preconditioned CG (Eisenstat's form) converges to the dense solution of
+    (blockdiag(H) + S + lam (diag(H) + diag(S))) x = -g, floor rows included."""
+    prob, scaled, root0, hinge0 = _walk_problem(fk, 8)
+    v = torch.zeros(prob.T, rt.NV_FIT, dtype=torch.float64)
+    v[:, :3] = torch.tensor(scaled.joint("Hips")) - 0.05  # some geometry below the floor
+    v[:, 6:] = torch.tensor(hinge0)
+    lin = prob.linearize(v, torch.tensor(root0))
+    H, g = prob.with_floor(lin, lin.low < 0)
+    assert (lin.low < 0).any()
+    lam, T, n = 1e-3, prob.T, rt.NV_FIT
+    eye = torch.eye(T * n, dtype=torch.float64)
+    A = torch.stack([prob.smooth_apply(e.view(T, n)).view(-1) for e in eye], 1)  # S
+    sdiag = prob.smooth_diag()
+    for t in range(T):
+        damp = lam * (torch.diagonal(H[t]) + sdiag[t] + 1e-6)
+        A[t * n : (t + 1) * n, t * n : (t + 1) * n] += H[t] + torch.diag(damp)
+    expected = torch.linalg.solve(A, -g.reshape(-1)).view(T, n)
+    x, products = rt._DampedSystem(prob, H.clone(), lam).solve(-g, rtol=1e-10, iterations=3000)
+    assert float((x - expected).norm() / expected.norm()) < 1e-6
+    assert products > 1
+
+
+def test_float32_fk_agrees(model):
+    qpos = torch.tensor(_random_qpos(4, seed=1))
+    fk64 = rt.TorchFK(model)
+    fk32 = fk64.astype(torch.float32)
+    args = (qpos[:, :3], quat_to_matrix(qpos[:, 3:7]), qpos[:, 7:])
+    pos64, rot64 = fk64(*args)
+    pos32, rot32 = fk32(*(a.float() for a in args))
+    assert pos32.dtype == torch.float32
+    np.testing.assert_allclose(pos32.numpy(), pos64.numpy(), atol=2e-5)
+    low32 = fk32.lowest_z(pos32, rot32).numpy()
+    np.testing.assert_allclose(low32, fk64.lowest_z(pos64, rot64).numpy(), atol=2e-5)
 
 
 def test_planted_mask():
@@ -133,3 +175,14 @@ def test_retarget_walk_snippet_meets_goals(model):
     assert row["ok"], row
     assert row["planted_frames"] > 20
     assert row["plant_height_cm"] < 0.5  # planted feet are on the floor, not above it
+
+
+def test_retarget_lying_snippet_meets_goals(model):
+    """Lying on the floor: the copied pose starts deep in the floor; the floor's active set
+    lifts every body out (no penetration) while the keypoints stay on the source."""
+    clip = import_bvh(LIE, name="lie", start_s=5.0)
+    fit = clip.meta["retarget"]["fit"]
+    assert fit["cost_start"]["floor"] > 100.0 and fit["cost_final"]["floor"] < 0.05
+    assert fit["steps"] < rt.FitWeights().iterations  # stopped on the tolerance
+    row = check_clip(clip, source_for(LIE, 30.0, 5.0, None), model)
+    assert row["ok"], row

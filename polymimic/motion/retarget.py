@@ -28,7 +28,10 @@ Method (all frames of a clip at once):
    planting**: on frames where a source foot point (ankle or toe) is planted (within
    PLANT_HEIGHT of its lowest height and slower than PLANT_SPEED, :func:`planted_mask`), the
    matching SMPL body's lowest geometry point is held on the floor and its horizontal position
-   at one constant per contact phase (:func:`contact_pins`).
+   at one constant per contact phase (:func:`contact_pins`). Each step's model holds the floor
+   rows of the bodies the step itself puts below the floor (an active-set iteration), and its
+   linear system is solved roughly, by block-Jacobi preconditioned conjugate gradients; the
+   fit runs in float32.
 
 The result is a (T, 76) qpos; :func:`polymimic.motion.clip.clip_from_qpos` turns it into a clip.
 """
@@ -57,8 +60,8 @@ from polymimic.rotations import (
 )
 
 METHOD = (
-    "polymimic retarget v1: levelled, scaled source; rotation copy; batched Levenberg-Marquardt "
-    "keypoint fit with foot planting"
+    "polymimic retarget v2: levelled, scaled source; rotation copy; batched Levenberg-Marquardt "
+    "keypoint fit with foot planting and floor active sets"
 )
 
 PLANT_HEIGHT = 0.02  # m above the foot point's lowest height in the clip
@@ -136,7 +139,8 @@ class FitWeights:
     limit: float = 10.0
     prior: float = 0.0002
     iterations: int = 60
-    tolerance: float = 1e-4  # stop when a step lowers the cost by less than this fraction
+    # stop after SMALL_STEPS consecutive steps lowering the cost by less than this fraction
+    tolerance: float = 3e-4
 
 
 @dataclass
@@ -476,7 +480,7 @@ TAIL_DECREASE = 0.01
 PCG_RTOL_TAIL = 0.01
 PCG_ITERATIONS_TAIL = 60
 STEP_SCALES = (1.0, 0.5, 0.25)  # tried in turn along a step before the damping is raised
-SMALL_STEPS = 2  # stop after this many consecutive steps lowering the cost by < tolerance
+SMALL_STEPS = 2  # see FitWeights.tolerance
 
 
 @dataclass
@@ -731,23 +735,22 @@ class _Problem:
         return out
 
     @functools.cached_property
-    def smooth_offdiag(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """S[t, t-1] (T-1, 75) and S[t, t-2] (T-2, 75): the couplings of S = D2^T W D2."""
+    def _smooth_band(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Diagonals of S = D2^T W D2: S[t, t] (T, 75), S[t, t-1] (T-1, 75), S[t, t-2] (T-2, 75)."""
         T = self.T
-        near = torch.zeros(max(T - 1, 0), dtype=self.dtype)
-        if T >= 3:
-            near[0] = near[-1] = -2.0  # a frame at either end is in one second difference
-            near[1:-1] = -4.0
-        far = torch.ones(max(T - 2, 0), dtype=self.dtype)
-        return near[:, None] * self.smooth_w, far[:, None] * self.smooth_w
+        band = [torch.zeros(max(T - k, 0), dtype=self.dtype) for k in range(3)]
+        stencil = (1.0, -2.0, 1.0)  # each second difference x[t] - 2 x[t+1] + x[t+2]
+        for i in range(3):
+            for j in range(i, 3):
+                band[j - i][i : i + T - 2] += stencil[i] * stencil[j]  # S[m+i, m+j], all m
+        return tuple(b[:, None] * self.smooth_w for b in band)
 
     def smooth_diag(self) -> torch.Tensor:
-        T = self.T
-        c = torch.zeros(T, dtype=self.dtype)
-        if T >= 3:
-            for off, k in ((0, 1.0), (1, 4.0), (2, 1.0)):
-                c[off : T - 2 + off] += k
-        return c[:, None] * self.smooth_w
+        return self._smooth_band[0]
+
+    @property
+    def smooth_offdiag(self) -> tuple[torch.Tensor, torch.Tensor]:
+        return self._smooth_band[1], self._smooth_band[2]
 
     def cost_terms(self, v, root_rot, pose: _Pose | None = None) -> dict[str, float]:
         res = self.residuals(v, root_rot, pose=pose)
@@ -900,8 +903,8 @@ def fit(
     cost is tried at half and a quarter length before the damping is raised.
     """
     threads = torch.get_num_threads()
-    # Hundreds of small batched ops: one thread is several times faster than two or more, and
-    # much faster still on a machine shared with other jobs.
+    # Many small batched ops: a second thread saves 8 % of the wall time for 80 % more CPU time
+    # (walk take, 2 cores), and costs far more on a machine shared with other jobs.
     torch.set_num_threads(1)
     try:
         return _fit(scaled, root_rot0, hinge0, glob_rot, fk, weights or FitWeights())
