@@ -471,7 +471,7 @@ NV_FIT = 6 + humanoid.NUM_DOF  # per-frame unknowns: root position, root rotatio
 # benchmarks/importer_throughput.py).
 ACTIVE_SET_SOLVES = 3  # linear solves per step at most while the floor's active set settles
 ACTIVE_SET_SLACK = 0.002  # m: new predicted penetrations shallower than this wait for the next step
-FIT_DTYPE = torch.float32  # the fit's arithmetic: the same figures as float64, 1.6x faster
+FIT_DTYPE = torch.float32  # measured: the same figures as float64 on the three takes, 1.5x faster
 PCG_RTOL = 0.03  # truncated inner solve: residual relative to the gradient
 PCG_ITERATIONS = 30
 # Near the optimum (the last step lowered the cost by less than TAIL_DECREASE) the steps go
