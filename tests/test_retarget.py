@@ -103,7 +103,8 @@ def test_damped_system_solves_the_lm_system(fk):
         damp = lam * (torch.diagonal(H[t]) + sdiag[t] + 1e-6)
         A[t * n : (t + 1) * n, t * n : (t + 1) * n] += H[t] + torch.diag(damp)
     expected = torch.linalg.solve(A, -g.reshape(-1)).view(T, n)
-    x, products = rt._DampedSystem(prob, H.clone(), lam).solve(-g, rtol=1e-10, iterations=3000)
+    system = rt._DampedSystem(prob, H.clone(), lam)
+    x, products = system.solve(-g, None, rtol=1e-10, iterations=3000)
     assert float((x - expected).norm() / expected.norm()) < 1e-6
     assert products > 1
 

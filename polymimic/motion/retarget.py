@@ -472,13 +472,18 @@ NV_FIT = 6 + humanoid.NUM_DOF  # per-frame unknowns: root position, root rotatio
 ACTIVE_SET_SOLVES = 3  # linear solves per step at most while the floor's active set settles
 ACTIVE_SET_SLACK = 0.002  # m: new predicted penetrations shallower than this wait for the next step
 FIT_DTYPE = torch.float32  # measured: the same figures as float64 on the three takes, 1.5x faster
-PCG_RTOL = 0.03  # truncated inner solve: residual relative to the gradient
-PCG_ITERATIONS = 30
-# Near the optimum (the last step lowered the cost by less than TAIL_DECREASE) the steps go
-# where the model is weak, which a rougher solve misses: solve more accurately there.
+# Inner solves (PCG): residual relative to the gradient, and at most so many iterations.
+# The first OPENING_STEPS steps are solved accurately and without the floor's active-set
+# iteration: that path leads the crouching takes (hips near gimbal lock, several minima) into
+# the minimum the exact method finds, where rough or active-set first steps settle in one with
+# 0.5-1.5 cm larger keypoint errors. Then the solves are truncated (PCG_ACCURACY); near the
+# optimum (the last step lowered the cost by less than TAIL_DECREASE) the steps go where the
+# model is weak, which a rougher solve misses (TAIL_ACCURACY).
+OPENING_STEPS = 3
+OPENING_ACCURACY = (1e-4, 200)
+PCG_ACCURACY = (0.03, 30)
 TAIL_DECREASE = 0.01
-PCG_RTOL_TAIL = 0.01
-PCG_ITERATIONS_TAIL = 60
+TAIL_ACCURACY = (0.01, 60)
 STEP_SCALES = (1.0, 0.5, 0.25)  # tried in turn along a step before the damping is raised
 SMALL_STEPS = 2  # see FitWeights.tolerance
 
@@ -806,7 +811,7 @@ class _DampedSystem:
     def apply(self, x):
         return (self.blocks @ x[..., None])[..., 0] + self.coupling(x)
 
-    def solve(self, b, x0=None, rtol: float = PCG_RTOL, iterations: int = PCG_ITERATIONS):
+    def solve(self, b, x0, rtol: float, iterations: int):
         """An approximate solution, from x0 (or 0), and the number of block products spent."""
 
         def precond(r):  # M^-1 r by two triangular solves (cheaper than forming M^-1)
@@ -837,21 +842,22 @@ class _DampedSystem:
         return x, products
 
 
-def _lm_step(prob: _Problem, lin: _Linear, lam: float, dv0, counts: dict, tail: bool):
+def _lm_step(prob: _Problem, lin: _Linear, lam: float, dv0, counts: dict, phase: str):
     """The step for damping lam and the model's predicted decrease along it (a function of the
-    step's scale).
+    step's scale). ``phase``: "opening", "main" or "tail" (see OPENING_STEPS).
 
     The floor's active set (bodies whose floor rows are in the model) starts as the bodies
-    below the floor and is updated to those the step puts below it (primal-dual active set),
-    while a step puts new bodies deeper than ACTIVE_SET_SLACK; of the steps tried, the one
-    with the largest predicted decrease is returned.
+    below the floor; except in an opening step it is then updated to those the step puts below
+    it (primal-dual active set), while a step puts new bodies deeper than ACTIVE_SET_SLACK; of
+    the steps tried, the one with the largest predicted decrease is returned.
     """
+    accuracy = {"opening": OPENING_ACCURACY, "main": PCG_ACCURACY, "tail": TAIL_ACCURACY}[phase]
     active = lin.low < 0
     H, g = prob.with_floor(lin, active)
     system = _DampedSystem(prob, H, lam)
     dv, best = dv0, None
-    for _ in range(ACTIVE_SET_SOLVES):
-        dv, n = system.solve(-g, dv, *((PCG_RTOL_TAIL, PCG_ITERATIONS_TAIL) if tail else ()))
+    for _ in range(1 if phase == "opening" else ACTIVE_SET_SOLVES):
+        dv, n = system.solve(-g, dv, *accuracy)
         counts["linear_solves"] += 1
         counts["block_products"] += n
         decrease, low_new = prob.model_decrease(lin, dv)
@@ -929,7 +935,8 @@ def _fit(scaled, root_rot0, hinge0, glob_rot, fk, w: FitWeights) -> tuple[np.nda
         lin = prob.linearize(v, root_rot, pose)
         accepted = None
         while accepted is None and lam <= 1e8:
-            dv, decrease = _lm_step(prob, lin, lam, dv_prev, counts, tail)
+            phase = "opening" if counts["steps"] < OPENING_STEPS else "tail" if tail else "main"
+            dv, decrease = _lm_step(prob, lin, lam, dv_prev, counts, phase)
             accepted = _line_search(prob, v, root_rot, dv, decrease, cost)
             if accepted is None:
                 counts["rejected_steps"] += 1
