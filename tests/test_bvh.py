@@ -255,7 +255,9 @@ def test_numerical_failure_of_the_fit_gives_one_line(tmp_path, monkeypatch):
     def not_positive_definite(*args, **kwargs):
         raise torch.linalg.LinAlgError("linalg.cholesky: The factorization could not be completed")
 
-    monkeypatch.setattr(torch.linalg, "cholesky", not_positive_definite)
+    from polymimic.motion import retarget
+
+    monkeypatch.setattr(retarget, "fit", not_positive_definite)  # whatever solver it uses
     with pytest.raises(UserError, match="retarget fit failed numerically") as e:
         import_file(src)
     assert str(e.value).startswith(f"{src}: ") and "\n" not in str(e.value)
