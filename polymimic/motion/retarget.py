@@ -480,7 +480,7 @@ FIT_DTYPE = torch.float32  # measured: the same figures as float64 on the three 
 # optimum (the last step lowered the cost by less than TAIL_DECREASE) the steps go where the
 # model is weak, which a rougher solve misses (TAIL_ACCURACY).
 OPENING_STEPS = 3
-OPENING_ACCURACY = (1e-4, 200)
+OPENING_ACCURACY = (3e-4, 100)
 PCG_ACCURACY = (0.03, 30)
 TAIL_DECREASE = 0.01
 TAIL_ACCURACY = (0.01, 60)
