@@ -474,9 +474,10 @@ ACTIVE_SET_SLACK = 0.002  # m: new predicted penetrations shallower than this wa
 FIT_DTYPE = torch.float32  # measured: the same figures as float64 on the three takes, 1.5x faster
 # Inner solves (PCG): residual relative to the gradient, and at most so many iterations.
 # The first OPENING_STEPS steps are solved accurately and without the floor's active-set
-# iteration: that path leads the crouching takes (hips near gimbal lock, several minima) into
-# the minimum the exact method finds, where rough or active-set first steps settle in one with
-# 0.5-1.5 cm larger keypoint errors. Then the solves are truncated (PCG_ACCURACY); near the
+# iteration: on the crouching takes (hips near gimbal lock, several minima; B24, B25, A10)
+# rough or active-set first steps settle in minima with 0.5-1.5 cm larger keypoint errors
+# than v1's, this opening in ones as good or better. Then the solves are truncated
+# (PCG_ACCURACY); near the
 # optimum (the last step lowered the cost by less than TAIL_DECREASE) the steps go where the
 # model is weak, which a rougher solve misses (TAIL_ACCURACY).
 OPENING_STEPS = 3
