@@ -477,9 +477,9 @@ FIT_DTYPE = torch.float32  # measured: the same figures as float64 on the three 
 # iteration: on the crouching takes (hips near gimbal lock, several minima; B24, B25, A10)
 # rough or active-set first steps settle in minima with 0.5-1.5 cm larger keypoint errors
 # than v1's, this opening in ones as good or better. Then the solves are truncated
-# (PCG_ACCURACY); near the
-# optimum (the last step lowered the cost by less than TAIL_DECREASE) the steps go where the
-# model is weak, which a rougher solve misses (TAIL_ACCURACY).
+# (PCG_ACCURACY); near the optimum (the last step lowered the cost by less than
+# TAIL_DECREASE) the steps go where the model is weak, which a rougher solve misses
+# (TAIL_ACCURACY).
 OPENING_STEPS = 3
 OPENING_ACCURACY = (3e-4, 100)
 PCG_ACCURACY = (0.03, 30)
