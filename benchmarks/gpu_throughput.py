@@ -36,6 +36,7 @@ import traceback
 
 import mujoco
 import torch
+from _machine import cpu_name  # benchmarks/, the script's folder
 
 from polymimic.sim.base import SimConfig, make_sim
 from polymimic.sim.warp import cuda_available, warp_available
@@ -44,12 +45,7 @@ SIZES = [1024, 4096, 16384]
 
 
 def machine_info(device: str) -> list[str]:
-    cpu = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo") as f:
-            cpu = next(line.split(":", 1)[1].strip() for line in f if "model name" in line)
-    except (OSError, StopIteration):
-        pass
+    cpu = cpu_name()
     lines = [
         f"machine: {platform.platform()}; {cpu}; {os.cpu_count()} CPUs; load average "
         f"{os.getloadavg()[0]:.2f}",

@@ -30,6 +30,7 @@ from pathlib import Path
 
 import mujoco
 import torch
+from _machine import cpu_name  # benchmarks/, the script's folder
 
 import polymimic.motion.bvh as bvh
 from polymimic import humanoid
@@ -75,12 +76,7 @@ def load_retarget(path: str):
 
 
 def machine_line() -> str:
-    cpu = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo") as f:
-            cpu = next(line.split(":", 1)[1].strip() for line in f if "model name" in line)
-    except (OSError, StopIteration):
-        pass
+    cpu = cpu_name()
     return (
         f"machine: {platform.platform()}; {cpu}; {os.cpu_count()} CPUs; load average "
         f"{os.getloadavg()[0]:.2f} at start; python {platform.python_version()}, torch "
