@@ -39,21 +39,21 @@ BAD = [int(w) for w in (mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWA
                         mujoco.mjtWarning.mjWARN_BADQACC)]  # fmt: skip
 CONTROL_DT = 1.0 / 30.0
 
-# name: (timestep, substeps, armature or None, contact timeconst or None, integrator or None)
+# name: (timestep, substeps, armature, contact timeconst or None, integrator or None)
 SETTINGS = {
-    "1/120 x 4 (today)": (1 / 120, 4, None, None, None),
-    "1/60 x 2": (1 / 60, 2, None, None, None),
-    "1/60 x 2, solref 0.04": (1 / 60, 2, None, 0.04, None),
+    "1/120 x 4, armature 0.02 (before)": (1 / 120, 4, 0.02, None, None),
+    "1/60 x 2, armature 0.02": (1 / 60, 2, 0.02, None, None),
+    "1/60 x 2, armature 0.02, solref 0.04": (1 / 60, 2, 0.02, 0.04, None),
+    "1/60 x 2, armature 0.02, implicit": (1 / 60, 2, 0.02, None, "implicit"),
     "1/60 x 2, armature 0.05": (1 / 60, 2, 0.05, None, None),
-    "1/60 x 2, implicit": (1 / 60, 2, None, None, "implicit"),
-    "1/90 x 3": (1 / 90, 3, None, None, None),
+    "1/60 x 2, armature 0.1": (1 / 60, 2, 0.1, None, None),
+    "1/60 x 2, armature 0.15 (default)": (1 / 60, 2, 0.15, None, None),
+    "1/90 x 3, armature 0.02": (1 / 90, 3, 0.02, None, None),
 }
 
 
 def make_model(timestep, armature, timeconst, integrator) -> mujoco.MjModel:
-    model = build_model(SimConfig(timestep=timestep))
-    if armature is not None:
-        model.dof_armature[6:] = armature
+    model = build_model(SimConfig(timestep=timestep, armature=armature))
     if timeconst is not None:
         model.geom_solref[:, 0] = timeconst
     if integrator is not None:

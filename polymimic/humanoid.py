@@ -114,7 +114,7 @@ NV = 6 + NUM_DOF  # 75
 KP = np.repeat([b.kp for b in BODIES[1:]], 3).astype(np.float64)
 KD = np.repeat([b.kd for b in BODIES[1:]], 3).astype(np.float64)
 TORQUE_LIMIT = 500.0  # N m per hinge, ProtoMotions v3's SMPL effort limit
-ARMATURE = 0.02
+ARMATURE = 0.02  # the MJCF's; simulation uses SimConfig.armature (kg m^2)
 
 FOOT_BODIES = ("L_Ankle", "L_Toe", "R_Ankle", "R_Toe")
 KEYPOINT_BODIES = ("L_Ankle", "R_Ankle", "L_Toe", "R_Toe", "L_Hand", "R_Hand", "Head")
@@ -129,7 +129,7 @@ CONTACT_EXCLUSIONS = (
 # Lowest geometry point below the pelvis joint in the T-pose is 1.1600 m (foot boxes); see
 # tests/test_humanoid.py, which measures it from the built model.
 TPOSE_PELVIS_HEIGHT = 0.9367
-DEFAULT_TIMESTEP = 1.0 / 120.0
+DEFAULT_TIMESTEP = 1.0 / 60.0
 
 
 def smpl_to_mujoco(v) -> np.ndarray:

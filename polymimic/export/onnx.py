@@ -112,7 +112,7 @@ def build_metadata(policy, onnx_name: str) -> dict:
         "body_names": list(humanoid.BODY_NAMES),
         "kp": [float(x) for x in humanoid.KP],
         "kd": [float(x) for x in humanoid.KD],
-        "armature": humanoid.ARMATURE,
+        "armature": sim.armature,
         "qpos_layout": "root pos xyz (m), root quat wxyz, 69 hinge angles (joint_names order)",
         "action": _pd_rule(env_cfg),
         "clips": policy.clips,

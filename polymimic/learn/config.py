@@ -56,6 +56,9 @@ class TrainConfig(RunConfig):
     max_samples: int = param(0, "stop after this many env samples (0: no limit)", ge=0)
     stop_on_success: bool = param(False, "stop once success == 1 and gt_err <= target_gt_err")
     target_gt_err: float = param(0.06, "m, the gt_err that stop_on_success asks for", gt=0)
+    target_robust_success: float = param(
+        1.0, "the robust success that stop_on_success asks for (with eval_trials)", ge=0, le=1
+    )
     # a fine-tuned (distilled) network was fitted to its observation statistics; re-estimating
     # them on its own rollouts shifts every input it sees
     freeze_actor_normalizer: bool = param(False, "keep the actor's observation statistics")

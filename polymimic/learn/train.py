@@ -75,6 +75,7 @@ class PPOTrainer(Trainer):
             max_minutes=c.max_minutes,
             stop_on_success=c.stop_on_success,
             target_gt_err=c.target_gt_err,
+            target_robust_success=c.target_robust_success,
         )
 
     @property

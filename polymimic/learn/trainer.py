@@ -42,6 +42,7 @@ class Schedule:
     max_minutes: float = 0.0
     stop_on_success: bool = False  # stop at an evaluation with success 1 and gt_err <= target
     target_gt_err: float = 0.0
+    target_robust_success: float = 1.0  # ... and, when it ran perturbed trials, this many pass
 
     def evaluates(self, iteration: int) -> bool:
         return iteration % self.eval_every == 0 or iteration == self.max_iterations
@@ -58,6 +59,7 @@ class Schedule:
             and iteration % self.eval_every == 0
             and last_eval.get("success") == 1.0
             and last_eval.get("gt_err", 1.0) <= self.target_gt_err
+            and last_eval.get("robust_success", 1.0) >= self.target_robust_success
         ):
             return "success"
         if self.max_samples and samples >= self.max_samples:
@@ -164,8 +166,14 @@ def _write_csv(path, header: list[str], rows: list[dict]) -> None:
 
 
 def improves(ev: dict, best: dict | None) -> bool:
-    """Higher success rate first, then lower gt_err."""
-    return best is None or (ev["success"], -ev["gt_err"]) > (best["success"], -best["gt_err"])
+    """Higher robust success first (when both evaluations ran perturbed trials), then higher
+    nominal success, then lower nominal gt_err."""
+
+    def key(e: dict) -> tuple:
+        robust = e.get("robust_success", -1.0) if "robust_success" in ev else 0.0
+        return (robust, e["success"], -e["gt_err"])
+
+    return best is None or key(ev) > key(best)
 
 
 def to_cpu(obj):
@@ -328,6 +336,7 @@ class Trainer:
             "wall_s": self.wall,
             "success": ev["success"],
             "gt_err": ev["gt_err"],
+            **({"robust_success": ev["robust_success"]} if "robust_success" in ev else {}),
         }
         try:
             self.save("best.pt")

@@ -22,6 +22,7 @@ from polymimic.env.tracking import TrackingEnv, TrackingEnvConfig
 from polymimic.errors import UserError
 from polymimic.policy.checkpoint import check_obs_layout, check_state_dict, load_checkpoint
 from polymimic.policy.networks import Actor, Critic, PolicyConfig
+from polymimic.sim.base import sim_config_of
 
 
 def build_actor(policy_cfg: PolicyConfig, obs_dim: int, act_dim: int) -> Actor:
@@ -35,13 +36,18 @@ def build_critic(policy_cfg: PolicyConfig, obs_dim: int) -> Critic:
     return Critic(obs_dim, tuple(policy_cfg.critic_hidden), policy_cfg.activation)
 
 
-def env_config_of(train_cfg) -> TrackingEnvConfig:
+def env_config_of(train_cfg, recorded_sim: dict | None = None) -> TrackingEnvConfig:
     """THE conversion of a run's config (a TrainConfig or DistillConfig, or the dict a
     checkpoint stores, whose ``env`` may list only the fields that differ from the defaults) to
-    the TrackingEnvConfig its envs run with: its ``env`` section, seeded by the run's seed."""
+    the TrackingEnvConfig its envs run with: its ``env`` section, seeded by the run's seed.
+    Physics settings the config does not record come from ``recorded_sim`` (the checkpoint's
+    ``sim`` block) and then from the settings of their day (:func:`sim_config_of`), never from
+    today's defaults."""
     d = train_cfg if isinstance(train_cfg, dict) else to_dict(train_cfg)
-    env = from_dict(TrackingEnvConfig, dict(d.get("env") or {}), "config.env")
-    return dataclasses.replace(env, seed=int(d.get("seed", 0)))
+    env_d = dict(d.get("env") or {})
+    sim = sim_config_of(env_d.pop("sim", None), recorded_sim)
+    env = from_dict(TrackingEnvConfig, env_d, "config.env")
+    return dataclasses.replace(env, seed=int(d.get("seed", 0)), sim=sim)
 
 
 def policy_config_of(train_cfg) -> PolicyConfig:
@@ -118,7 +124,7 @@ def load_policy(path_or_policy, backend: str | None = None, device: str | None =
     data = load_checkpoint(path)  # structure, types, JSON, finiteness, checksum, humanoid
     config = data["config"]
     try:
-        env_cfg = env_config_of(config)
+        env_cfg = env_config_of(config, data.get("sim"))
         policy_cfg = policy_config_of(config)
     except (TypeError, ValueError, UserError) as e:
         raise UserError(f"{path}: not a polymimic checkpoint: bad config ({e})") from None

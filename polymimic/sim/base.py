@@ -13,7 +13,7 @@ into a valid state (the env resets them to their reference).
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields
 from typing import Protocol, runtime_checkable
 
 import torch
@@ -30,7 +30,10 @@ class SimConfig(Config):
     """Physics rate and actuation; stored with every checkpoint (``to_dict``).
 
     Defaults were chosen by measured stability (see the notes in ``polymimic/sim/cpu.py``):
-    physics at 1/120 s with 4 substeps gives 30 Hz control. ``torque_limit=None`` drops the
+    physics at 1/60 s with 2 substeps gives 30 Hz control (the paper's rate), stable with a
+    rotor inertia (``armature``) of 0.15 kg m^2 on every hinge; without it, large PD-target
+    jumps diverge at 1/60 s. Checkpoints trained before this default (1/120 s x 4, armature
+    0.02, :data:`LEGACY_SIM`) keep their own settings. ``torque_limit=None`` drops the
     actuators' force clamp: with MuJoCo's explicit position gain, a clamped (saturated) PD loses
     its implicit damping and the light distal bodies (hands, wrists, toes) blow up within a
     second under exploration-like targets at 1/120 s; without the clamp the same targets are
@@ -38,7 +41,8 @@ class SimConfig(Config):
     """
 
     timestep: float = param(humanoid.DEFAULT_TIMESTEP, "s per physics step", gt=0, le=0.05)
-    substeps: int = param(4, "physics steps per control step", ge=1)
+    substeps: int = param(2, "physics steps per control step", ge=1)
+    armature: float = param(0.15, "kg m^2 rotor inertia added to every hinge", ge=0, le=10)
     torque_limit: float | None = param(None, "N m per hinge; None: unclamped PD", gt=0)
     nthread: int = param(0, "simulation threads (0: all CPUs)", ge=0)
     max_abs_qvel: float = param(1.0e3, "|qvel| above this (rad/s, m/s) is divergence", gt=0)
@@ -58,6 +62,23 @@ class SimConfig(Config):
     def from_dict(cls, d: dict) -> SimConfig:
         """Inverse of ``to_dict`` (its derived keys are ignored); unknown keys are an error."""
         return from_dict(cls, {k: v for k, v in d.items() if k not in ("control_dt", "control_hz")})
+
+
+# The sim settings of every checkpoint trained before 2026-12-15 (physics at 1/120 s x 4, the
+# MJCF's armature): the values a checkpoint's config that does not record them ran with.
+LEGACY_SIM = {"timestep": 1.0 / 120.0, "substeps": 4, "armature": humanoid.ARMATURE}
+
+
+def sim_config_of(stored: dict | None, recorded: dict | None = None) -> SimConfig:
+    """The SimConfig a checkpoint ran with: its config's ``env.sim`` section, whose missing
+    fields (older checkpoints store only the fields that differed from the defaults of their
+    day) come from the checkpoint's recorded ``sim`` block and then from :data:`LEGACY_SIM`."""
+    stored = dict(stored or {})
+    if not stored.keys() >= {f.name for f in fields(SimConfig)}:
+        known = {f.name for f in fields(SimConfig)}
+        recorded = {k: v for k, v in (recorded or {}).items() if k in known and k != "nthread"}
+        stored = {**LEGACY_SIM, **recorded, **stored}
+    return SimConfig.from_dict(stored)
 
 
 class ConfigRates:

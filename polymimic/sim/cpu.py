@@ -74,8 +74,9 @@ _STAGE_NONE = int(mujoco.mjtStage.mjSTAGE_NONE)
 
 
 def build_model(config: SimConfig) -> mujoco.MjModel:
-    """The humanoid compiled at ``config.timestep`` with the configured torque clamp."""
+    """The humanoid compiled at ``config.timestep`` with the configured armature and clamp."""
     model = humanoid.load_model(timestep=config.timestep)
+    model.dof_armature[6:] = config.armature  # the hinges; the free root's 6 dofs have none
     if config.torque_limit is None:
         model.actuator_forcelimited[:] = 0
     else:
