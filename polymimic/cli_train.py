@@ -58,7 +58,7 @@ def _cmd_train_expert(args) -> None:
             *args.set,
         ]
         cfg = make_config(args.preset, overrides, clips=tuple(_check_clips([args.clip])))
-        trainer = PPOTrainer(cfg, run, kind="expert")
+        trainer = PPOTrainer(cfg, run, kind="expert", init_checkpoint=args.init)
     _report(trainer.train(), run)
 
 
@@ -305,6 +305,11 @@ def add_commands(sub) -> None:
     te.add_argument("--run", help="run folder (default runs/expert_<clip>)")
     te.add_argument("--resume", action="store_true", help="continue the run in --run")
     te.add_argument("--seed", type=int)
+    te.add_argument(
+        "--init",
+        help="warm start: the actor (weights and normaliser) of this checkpoint, e.g. an older "
+        "expert or a unified policy; this run's own config (physics, perturbations) applies",
+    )
     _add_set(te)
     te.add_argument("--backend", choices=["cpu", "warp"], help="physics backend (env.backend)")
     te.set_defaults(func=_cmd_train_expert)

@@ -25,7 +25,7 @@ def test_two_overrides_of_one_nested_section_both_survive():
     assert cfg.env.action_mode == "residual" and cfg.env.reward.w_gr == 0.3
     cfg = make_config("cpu", ["ppo.actor_lr=3e-4", "ppo.epochs=5", "env.sim.nthread=1"])
     assert (cfg.ppo.actor_lr, cfg.ppo.epochs, cfg.ppo.horizon) == (3e-4, 5, 16)
-    assert cfg.env.sim.nthread == 1 and cfg.env.sim.substeps == 4
+    assert cfg.env.sim.nthread == 1 and cfg.env.sim.substeps == 2
 
 
 def test_values_are_read_as_their_fields_type():
@@ -122,7 +122,7 @@ def test_describe_lists_every_leaf_field_with_type_and_range():
     rows = {r["field"]: r for r in describe(make_config("cpu"))}
     assert rows["ppo.actor_lr"]["type"] == "float" and rows["ppo.actor_lr"]["range"] == "> 0"
     assert rows["env.start_prob"]["range"] == "in [0, 1]"
-    assert rows["env.sim.timestep"]["value"] == pytest.approx(1 / 120)
+    assert rows["env.sim.timestep"]["value"] == pytest.approx(1 / 60)
     assert rows["policy.actor_hidden"]["value"] == (512, 256)
     assert "env.reward.w_gp" in rows and "env" not in rows
 

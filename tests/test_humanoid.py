@@ -3,6 +3,8 @@ import numpy as np
 import pytest
 
 from polymimic import humanoid
+from polymimic.sim.base import SimConfig
+from polymimic.sim.cpu import build_model
 
 
 def test_counts(model):
@@ -107,9 +109,12 @@ def test_actuation_is_pd_with_gain_table(model):
     assert kp["L_Toe_z"] == 500 and kp["Head_x"] == 500
 
 
-def test_pd_holds_tpose_standing(model):
+def test_pd_holds_tpose_standing():
+    """The simulated model (default SimConfig: 1/60 s, hinge armature 0.15) stands in the
+    T-pose for 2 s; the bare MJCF (armature 0.02) at 1/60 s sinks below 0.9 m."""
+    model = build_model(SimConfig())
     data = mujoco.MjData(model)
-    for _ in range(240):  # 2 s at 1/120
+    for _ in range(120):
         mujoco.mj_step(model, data)
     assert data.qpos[2] > 0.9
     assert np.all(np.isfinite(data.qpos))

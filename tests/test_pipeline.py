@@ -6,6 +6,7 @@ import json
 import pytest
 
 from polymimic.cli import main
+from polymimic.configs import apply_overrides
 from polymimic.errors import UserError
 from polymimic.learn.config import make_config, make_distill_config
 from polymimic.learn.distill import DistillTrainer, ExpertBank
@@ -70,6 +71,12 @@ def test_distill_bad_inputs(tmp_path, experts):
     with pytest.raises(UserError, match="incompatible observation layouts"):
         DistillTrainer(cfg, tmp_path / "c")
     assert not (tmp_path / "c").exists()
+    # experts label the student's states: one trained on other physics is refused
+    cfg = apply_overrides(_smoke_cfg(experts, 0.5), ["env.sim.armature=0.02"])
+    with pytest.raises(
+        UserError, match="expert for 'walk' was trained at 1/60 s x 2, armature 0.15"
+    ):
+        DistillTrainer(cfg, tmp_path / "e")
 
 
 def test_smoke_pipeline_writes_table_and_plots(tmp_path, experts, capsys):

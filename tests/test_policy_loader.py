@@ -2,6 +2,7 @@
 
 import dataclasses
 import hashlib
+import json
 import re
 
 import mujoco
@@ -66,6 +67,28 @@ def test_load_policy_gives_actor_and_trained_env_settings(path):
     env = policy.make_env()
     assert env.eval_mode and env.num_envs == 1 and env.library.clip_names == [CLIP]
     assert env.obs_layout == policy.obs_layout
+
+
+def test_a_checkpoint_keeps_the_physics_it_was_trained_at(tmp_path):
+    """Checkpoints from before the 1/60 s default store only the sim fields that differed from
+    the defaults of their day: the missing ones come from their recorded ``sim`` block, then
+    from the old defaults (1/120 s x 4, armature 0.02), never from today's."""
+    path = _save(tmp_path / "old.pt")
+    data = torch.load(path, weights_only=False)
+    data["config"] = (
+        json.loads(data["config"]) if isinstance(data["config"], str) else data["config"]
+    )
+    data["config"]["env"]["sim"] = {"nthread": 1}  # the committed checkpoints' partial form
+    data.pop("checksum", None)
+    ckpt.save_checkpoint(path, {k: v for k, v in data.items() if k not in ("format", "humanoid")})
+    sim = load_policy(path).trained_env_config.sim
+    assert (sim.timestep, sim.substeps, sim.armature) == (1 / 120, 4, 0.02) and sim.nthread == 1
+    recorded = {"timestep": 1 / 90, "substeps": 3, "backend": "mujoco.batch.Batch (cpu)"}
+    sim = env_config_of(data["config"], recorded).sim
+    assert (sim.timestep, sim.substeps, sim.armature) == (1 / 90, 3, 0.02)
+    # a full config (every checkpoint written since) is taken as it is
+    sim = env_config_of(make_config("tiny"), recorded).sim
+    assert (sim.timestep, sim.substeps, sim.armature) == (1 / 60, 2, 0.15)
 
 
 def test_env_config_of_one_seed_rule():

@@ -2,7 +2,7 @@ import math
 
 import torch
 
-from polymimic.learn.ppo import PPO, PPOConfig, RolloutBuffer, compute_gae
+from polymimic.learn.ppo import PPO, PPOConfig, RolloutBuffer, compute_gae, gaussian_kl
 from polymimic.policy.networks import Actor, Critic, ObsNormalizer, gaussian_log_prob
 
 
@@ -51,16 +51,14 @@ def test_actor_has_fixed_std_and_small_initial_output():
     assert "log_std" not in dict(actor.named_parameters())  # not learned
 
 
-def test_ppo_update_improves_a_bandit():
+def _train_bandit(anchor_kl_coef: float = 0.0) -> float:
+    """PPO on reward -(a - 0.5)^2 from a mean near 0; the final mean action."""
     torch.manual_seed(0)
-    # reward = -(a - 0.5)^2 per action dim: the mean should move towards 0.5
     actor = Actor(2, 1, hidden=(16,), action_std=0.3)
     critic = Critic(2, hidden=(16,))
-    ppo = PPO(
-        actor,
-        critic,
-        PPOConfig(horizon=8, epochs=4, minibatches=2, actor_lr=1e-2, critic_lr=1e-2, gamma=0.0),
-    )
+    cfg = PPOConfig(horizon=8, epochs=4, minibatches=2, actor_lr=1e-2, critic_lr=1e-2, gamma=0.0,
+                    anchor_kl_coef=anchor_kl_coef)  # fmt: skip
+    ppo = PPO(actor, critic, cfg)
     obs = torch.ones(64, 2)
     for _ in range(30):
         buf = RolloutBuffer(8, 64, 2, 1)
@@ -78,9 +76,34 @@ def test_ppo_update_improves_a_bandit():
                     torch.zeros(64, dtype=torch.bool),
                     torch.ones(64, dtype=torch.bool),
                 )
-        ppo.update(buf)
-    final = actor.act(obs)[0].mean().item()
+        stats = ppo.update(buf)
+    assert ("anchor_kl" in stats) == (anchor_kl_coef > 0)
+    return actor.act(obs)[0].mean().item()
+
+
+def test_ppo_update_improves_a_bandit():
+    final = _train_bandit()
     assert math.isclose(final, 0.5, abs_tol=0.15), final
+
+
+def test_anchor_kl_holds_the_policy_near_where_it_started():
+    """With the KL penalty to the initial policy the mean stops short of the optimum 0.5: the
+    penalty's gradient (coef * mean / std^2) balances the advantage's."""
+    free, anchored = _train_bandit(), _train_bandit(anchor_kl_coef=2.0)
+    assert 0.05 < anchored < free - 0.25, (anchored, free)
+
+
+def test_gaussian_kl_matches_torch_distributions():
+    from torch.distributions import Normal, kl_divergence
+
+    mp, sp, mq, sq = (
+        torch.randn(4, 3),
+        torch.rand(4, 3) + 0.1,
+        torch.randn(4, 3),
+        torch.rand(4, 3) + 0.1,
+    )
+    expected = kl_divergence(Normal(mp, sp), Normal(mq, sq)).sum(-1)
+    torch.testing.assert_close(gaussian_kl(mp, sp, mq, sq), expected)
 
 
 def test_critic_warmup_holds_the_actor():

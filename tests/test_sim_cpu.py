@@ -6,8 +6,10 @@ import pytest
 import torch
 
 from polymimic import humanoid
+from polymimic.dataset import resolve_clip
 from polymimic.errors import UserError
-from polymimic.sim.base import SimBackend, SimConfig
+from polymimic.motion.clip import load_clip
+from polymimic.sim.base import SimBackend, SimConfig, stability_warning
 from polymimic.sim.cpu import CpuSim, build_model, check_actuators
 
 
@@ -43,7 +45,7 @@ def test_torque_limit_option():
 
 def test_sim_config_defaults_and_validation():
     cfg = SimConfig()
-    assert cfg.substeps == 4 and cfg.timestep == pytest.approx(1 / 120)
+    assert cfg.substeps == 2 and cfg.timestep == pytest.approx(1 / 60) and cfg.armature == 0.15
     assert cfg.control_dt == pytest.approx(1 / 30)
     d = cfg.to_dict()
     assert d["control_hz"] == pytest.approx(30.0)
@@ -55,6 +57,30 @@ def test_sim_config_defaults_and_validation():
             SimConfig(**bad)
     with pytest.raises(UserError):
         CpuSim(0)
+
+
+def test_default_physics_survives_random_pd_targets():
+    """The stability test at the default rate: PD targets = walk's first pose + U(+-1 rad),
+    redrawn every control step, 32 envs x 2 s: no env diverges (at 1/60 s with the MJCF's
+    armature 0.02, 30 % do; see polymimic/sim/cpu.py)."""
+    n, rng = 32, np.random.default_rng(0)
+    sim = CpuSim(n)
+    assert sim.model.opt.timestep == pytest.approx(1 / 60) and sim.substeps == 2
+    assert np.allclose(sim.model.dof_armature[6:], 0.15)
+    q0 = torch.as_tensor(load_clip(resolve_clip("walk")).qpos[0], dtype=torch.float64)
+    sim.set_state(torch.arange(n), q0.expand(n, -1).clone(), torch.zeros(n, sim.qvel.shape[1]))
+    for _ in range(60):
+        targets = q0[7:] + torch.as_tensor(rng.uniform(-1.0, 1.0, (n, 69)))
+        assert not sim.step(targets.float()).any()
+    assert sim.divergence_count == 0
+
+
+def test_stability_warning_names_the_measured_rate():
+    assert stability_warning(SimConfig()) is None
+    assert stability_warning(SimConfig(timestep=1 / 120, substeps=4, armature=0.02)) is None
+    assert stability_warning(SimConfig(timestep=1 / 90, substeps=3, armature=0.15)) is None
+    assert "30 %" in stability_warning(SimConfig(armature=0.02))
+    assert "not known to be stable" in stability_warning(SimConfig(timestep=1 / 30, substeps=1))
 
 
 def test_kinematics_and_velocities_match_mujoco(random_states):

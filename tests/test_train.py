@@ -43,7 +43,7 @@ def test_tiny_expert_run_folder_and_checkpoint(tmp_path):
     data = load_checkpoint(run / "checkpoints" / "last.pt")
     assert data["iteration"] == 2 and data["samples"] == 2 * 8 * 4
     assert data["config"]["policy"]["actor_hidden"] == [32]
-    assert "normalizer.mean" in data["actor"] and data["sim"]["substeps"] == 4
+    assert "normalizer.mean" in data["actor"] and data["sim"]["substeps"] == 2
     assert _iterations(run) == [1, 2]
 
 

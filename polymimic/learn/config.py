@@ -74,6 +74,11 @@ class DistillConfig(RunConfig):
     warmup_iterations: int = param(100, "pure BC iterations (all expert-driven)", ge=0)
     dagger_ratio: float = param(0.75, "share of student-driven envs after the warm-up", ge=0, le=1)
     student_samples_actions: bool = param(True, "student-driven envs sample from its Gaussian")
+    # off-path states for the student to learn recoveries from: the labels stay the experts'
+    # means, only the executed actions are disturbed
+    action_noise: float = param(
+        0.0, "std (action units) of Gaussian noise on every executed action", ge=0, le=2
+    )
     dataset_size: int = param(1_000_000, "most recent labelled samples kept", ge=1, le=10**9)
     epochs: int = param(2, "passes over a slice of the dataset per iteration", ge=1, le=1000)
     batch_size: int = param(4096, "samples per gradient step", ge=1, le=10**8)

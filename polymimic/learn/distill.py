@@ -11,6 +11,7 @@ trained on it by the negative log-likelihood of the expert action under its Gaus
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import torch
@@ -33,19 +34,28 @@ from polymimic.policy.loader import build_actor, env_config_of, load_policy
 from polymimic.policy.networks import Actor, gaussian_log_prob
 
 
+def physics_of(sim) -> tuple[float, int, float]:
+    return (sim.timestep, sim.substeps, sim.armature)
+
+
+def _physics_text(sim) -> str:
+    return f"1/{1 / sim.timestep:.0f} s x {sim.substeps}, armature {sim.armature:g}"
+
+
 class ExpertBank:
     """Clip -> expert actor (each with its own normaliser); labels mixed batches per expert."""
 
-    def __init__(self, experts: dict[str, Actor], obs_layout: dict):
+    def __init__(self, experts: dict[str, Actor], obs_layout: dict, sims: dict | None = None):
         self.clip_names = list(experts)
         self.experts = [experts[c] for c in self.clip_names]
         self.obs_layout = obs_layout
+        self.sims = sims or {}  # clip -> the SimConfig its expert was trained with
         for e in self.experts:
             e.eval()
 
     @classmethod
     def from_checkpoints(cls, paths: dict[str, str | Path]) -> ExpertBank:
-        experts, first = {}, None
+        experts, sims, first = {}, {}, None
         for clip, path in paths.items():
             if path is None or not Path(path).is_file():
                 raise UserError(f"no expert checkpoint for clip '{clip}' (looked for {path})")
@@ -56,7 +66,19 @@ class ExpertBank:
                 first = expert
             check_obs_layout(expert.obs_layout, first.obs_layout, str(path), f"expert {first.path}")
             experts[clip] = expert.actor
-        return cls(experts, first.obs_layout)
+            sims[clip] = expert.trained_env_config.sim
+        return cls(experts, first.obs_layout, sims)
+
+    def check_physics(self, sim) -> None:
+        """Experts label the student's states: each must have been trained on this physics."""
+        for clip, theirs in self.sims.items():
+            ours = physics_of(sim)
+            if not all(math.isclose(a, b) for a, b in zip(ours, physics_of(theirs), strict=True)):
+                raise UserError(
+                    f"the expert for '{clip}' was trained at {_physics_text(theirs)}, this "
+                    f"distillation runs at {_physics_text(sim)}: retrain the expert, or set "
+                    "env.sim.timestep/substeps/armature to its values"
+                )
 
     def to(self, device: str | torch.device) -> ExpertBank:
         self.experts = [e.to(device) for e in self.experts]
@@ -105,6 +127,7 @@ class DistillTrainer(Trainer):
         self.bank = ExpertBank.from_checkpoints({c: cfg.experts[c] for c in cfg.clips})
         self.train_cfg = self._as_train_config()
         env_cfg = env_config_of(self.train_cfg)
+        self.bank.check_physics(env_cfg.sim)
         seed_offset = self._init_process(env_device(env_cfg), cfg.threads, cfg.seed)
         self.env = make_env(env_cfg, cfg.clips, cfg.num_envs, seed=env_cfg.seed + seed_offset)
         check_obs_layout(self.bank.obs_layout, self.env.obs_layout, "the experts",
@@ -193,6 +216,8 @@ class DistillTrainer(Trainer):
                 action = torch.where(student_env[:, None], mean, expert_action)
             else:
                 action = expert_action
+            if self.cfg.action_noise:
+                action = action + self.cfg.action_noise * torch.randn_like(action)
             obs, reward, _, _, _ = self.env.step(action)
             reward_sum += reward.mean()
         return obs, {

@@ -69,6 +69,18 @@ def _pipeline_preset(clips, expert, distill, ppo, finetune: dict, scratch: dict)
     )
 
 
+# the training perturbations of the robust recipe: the evaluator's (eval.core.EVAL_PERTURBATION)
+# with 1.5x its height error and 1.6x its start-state noise, no pushes; and the trainers'
+# periodic evaluation perturbed too, so that the best checkpoint is the most robust one
+ROBUST_TRAIN_PERTURBATION = {
+    "yaw_deg": 180.0,
+    "xy_offset_m": 1.0,
+    "height_offset_m": 0.015,
+    "joint_noise_rad": 0.08,
+    "joint_vel_noise": 0.8,
+}
+_ROBUST = {"env": {"perturb": ROBUST_TRAIN_PERTURBATION}, "eval_trials": 16}
+
 PIPELINE_PRESETS: dict[str, PipelinePreset] = {
     "smoke": _pipeline_preset(
         ("walk", "swing"),
@@ -95,6 +107,39 @@ PIPELINE_PRESETS: dict[str, PipelinePreset] = {
             "ppo": {"critic_warmup_iterations": 50, "actor_lr": 2e-5},
         },
         scratch={"max_minutes": 0, "max_samples": 11_000_000},
+    ),
+    # the robust recipe (issue 13): every stage trains on perturbed episodes (the evaluator's
+    # perturbations, a little larger), the students learn recoveries from noisy DAgger rollouts,
+    # and every evaluation (model selection, Table 1) is the perturbed one
+    "robust": PipelinePreset(
+        clips=PAPER_CLIPS,
+        eval_trials=16,
+        expert=merge(TRAIN_PRESETS["cpu"], {**_ROBUST, "eval_every": 10}),
+        distill=merge(
+            DISTILL_PRESETS["cpu"],
+            {
+                **_ROBUST,
+                "max_minutes": 18.0,
+                "warmup_iterations": 40,
+                "lr_final_frac": 0.1,
+                "action_noise": 0.1,
+            },
+        ),  # fmt: skip
+        finetune=merge(
+            TRAIN_PRESETS["cpu"],
+            {
+                **_ROBUST,
+                "max_samples": 0,
+                "stop_on_success": False,
+                "max_minutes": 18.0,
+                "freeze_actor_normalizer": True,
+                "ppo": {"critic_warmup_iterations": 50, "actor_lr": 2e-5},
+            },
+        ),  # fmt: skip
+        scratch=merge(
+            TRAIN_PRESETS["cpu"],
+            {**_ROBUST, "max_minutes": 0, "max_samples": 11_000_000, "stop_on_success": False},
+        ),
     ),
     "paper": _pipeline_preset(
         PAPER_CLIPS,

@@ -8,6 +8,7 @@ the CPU update. The update rules follow the anchors (anchors_method.md section 8
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass
 
 import torch
@@ -39,6 +40,12 @@ class PPOConfig(Config):
     # a fine-tune from a distilled student starts with a random critic whose advantages would
     # otherwise undo the student
     critic_warmup_iterations: int = param(0, "updates in which only the critic learns", ge=0)
+    # stage 3: PPO's own steps drift a distilled student off what it learned (Table 1's fine-tunes
+    # lost 0.17-0.33 success within a few dozen updates); a KL penalty to the policy it started
+    # from (KL-regularised RL) keeps what the student knew unless the advantages pay for it
+    anchor_kl_coef: float = param(
+        0.0, "weight of KL(initial actor || actor) on the rollout's states", ge=0
+    )
 
 
 def all_finite(tensors) -> bool:
@@ -52,6 +59,12 @@ def check_finite(what: str, tensors) -> None:
     """FloatingPointError (a diverged learner: the trainer stops the run) unless all_finite."""
     if not all_finite(tensors):
         raise FloatingPointError(f"{what} hold NaN or inf")
+
+
+def gaussian_kl(mean_p, std_p, mean_q, std_q) -> torch.Tensor:
+    """KL(p || q) of diagonal Gaussians, summed over the last dimension."""
+    var_ratio = (std_p / std_q) ** 2
+    return 0.5 * (var_ratio + ((mean_p - mean_q) / std_q) ** 2 - 1.0 - torch.log(var_ratio)).sum(-1)
 
 
 def compute_gae(
@@ -124,6 +137,13 @@ class PPO:
         self.value_norm = ObsNormalizer(1, clip=1e9).to(self.device)
         self.params = [*actor.net.parameters(), *critic.net.parameters()]
         self.num_updates = 0
+        self.anchor: Actor | None = None
+        if cfg.anchor_kl_coef > 0:
+            self.set_anchor(actor)
+
+    def set_anchor(self, actor: Actor) -> None:
+        """The policy the KL penalty pulls towards: a frozen copy of ``actor`` as it is now."""
+        self.anchor = copy.deepcopy(actor).eval().requires_grad_(False)
 
     # critic in "return units"
     def value(self, obs: torch.Tensor) -> torch.Tensor:
@@ -153,6 +173,8 @@ class PPO:
         n = obs.shape[0]
         mb = max(n // cfg.minibatches, 1)
         stats = {"actor_loss": 0.0, "value_loss": 0.0, "kl": 0.0, "clip_frac": 0.0}
+        if self.anchor is not None:
+            stats["anchor_kl"] = 0.0
         count = 0
         for _ in range(cfg.epochs):
             # cpu: the global generator as always; cuda: the device's generator, no transfer
@@ -175,6 +197,12 @@ class PPO:
                 a = adv[idx]
                 surr = torch.min(ratio * a, ratio.clamp(1 - cfg.clip, 1 + cfg.clip) * a)
                 actor_loss = -surr.mean()
+                if self.anchor is not None:
+                    with torch.no_grad():
+                        anchor_mean, anchor_std = self.anchor.act(obs[idx])
+                    anchor_kl = gaussian_kl(anchor_mean, anchor_std, mean, std).mean()
+                    actor_loss = actor_loss + cfg.anchor_kl_coef * anchor_kl
+                    stats["anchor_kl"] += anchor_kl.item()
                 if cfg.bounds_coef > 0:
                     excess = (mean.abs() - 1.0).clamp_min(0)
                     actor_loss = actor_loss + cfg.bounds_coef * (excess**2).sum(-1).mean()
@@ -236,6 +264,7 @@ class PPO:
             "critic_opt": self.critic_opt.state_dict(),
             "value_norm": self.value_norm.state_dict(),
             "num_updates": torch.tensor(self.num_updates),
+            **({"anchor": self.anchor.state_dict()} if self.anchor is not None else {}),
         }
 
     def load_state_dict(self, sd: dict) -> None:
@@ -243,3 +272,5 @@ class PPO:
         self.critic_opt.load_state_dict(sd["critic_opt"])
         self.value_norm.load_state_dict(sd["value_norm"])
         self.num_updates = int(sd.get("num_updates", 0))
+        if self.anchor is not None and "anchor" in sd:
+            self.anchor.load_state_dict(sd["anchor"])

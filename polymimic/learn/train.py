@@ -45,6 +45,8 @@ class PPOTrainer(Trainer):
             kind = state.get("kind", kind)
         self.cfg = cfg
         self.kind = kind
+        # the warm start's path, kept in every checkpoint of the run (also after a resume)
+        self.init_checkpoint = str(init_checkpoint or (state or {}).get("init_checkpoint", ""))
         env_cfg = env_config_of(cfg)
         seed_offset = self._init_process(env_device(env_cfg), cfg.threads, cfg.seed)
         self.env = make_env(env_cfg, cfg.clips, cfg.num_envs, seed=env_cfg.seed + seed_offset)
@@ -57,6 +59,8 @@ class PPOTrainer(Trainer):
         self.ppo = PPO(self.actor, self.critic, cfg.ppo)
         if init_checkpoint is not None:
             self._init_from(init_checkpoint)
+            if self.ppo.anchor is not None:
+                self.ppo.set_anchor(self.actor)  # the policy it starts from
         if state is not None:
             self._resume(state)
         self.actor.normalizer.frozen = cfg.freeze_actor_normalizer
@@ -109,6 +113,7 @@ class PPOTrainer(Trainer):
             "clips": list(self.cfg.clips),
             "obs_layout": self.obs_layout,
             "sim": self.env.sim_info,
+            **({"init_checkpoint": self.init_checkpoint} if self.init_checkpoint else {}),
             "actor": to_cpu(self.actor.state_dict()),
             "critic": to_cpu(self.critic.state_dict()),
             "ppo": to_cpu(self.ppo.state_dict()),

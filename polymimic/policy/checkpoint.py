@@ -111,6 +111,7 @@ _ENTRY_TYPES: dict[str, tuple[type, ...]] = {
     "rng": (torch.Tensor,),
     "cuda_rng": (torch.Tensor,),
     "source_checkpoint": (str,),
+    "init_checkpoint": (str,),
 }
 _JSON_ENTRIES = ("config", "obs_layout", "distill_config", "best")  # JSON objects ("" for best)
 _STATE_DICTS = ("actor", "critic")  # name -> tensor, every one floating point
@@ -344,6 +345,7 @@ def slim_checkpoint(src: str | Path, dst: str | Path) -> Path:
         "samples",
         "wall_s",
         "best",
+        "init_checkpoint",
     )
     payload = {k: data[k] for k in keep if k in data}
     payload["actor"] = data["actor"]

@@ -13,6 +13,8 @@ into a valid state (the env resets them to their reference).
 
 from __future__ import annotations
 
+import logging
+import math
 from dataclasses import asdict, dataclass, fields
 from typing import Protocol, runtime_checkable
 
@@ -23,6 +25,7 @@ from polymimic.configs import Config, from_dict, param
 from polymimic.errors import UserError
 
 Tensor = torch.Tensor
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -154,6 +157,48 @@ class SimBackend(Protocol):
 BACKENDS = ("cpu", "warp")
 
 
+# Share of envs diverged under PD targets = a clip's first pose + U(+-1 rad) redrawn every
+# control step (64-128 envs x 3-5 s, walk and crawl; benchmarks/physics_stability.py, the
+# table in polymimic/sim/cpu.py): (timestep, armature) -> rate, at 30 Hz control, implicitfast.
+MEASURED_DIVERGENCE = {
+    (1 / 120, 0.02): 0.0,
+    (1 / 90, 0.02): 0.0,
+    (1 / 60, 0.02): 0.30,
+    (1 / 60, 0.05): 0.06,
+    (1 / 60, 0.07): 0.23,
+    (1 / 60, 0.10): 0.04,
+    (1 / 60, 0.15): 0.0,
+    (1 / 60, 0.20): 0.0,
+}
+
+
+def stability_warning(config: SimConfig) -> str | None:
+    """Why ``config`` may diverge on this humanoid (None: measured stable, or finer than a
+    setting measured stable). A smaller timestep and a larger armature are taken to be at least
+    as stable as a measured stable setting."""
+    dt, arm = config.timestep, config.armature
+    rate = MEASURED_DIVERGENCE.get(next(
+        (k for k in MEASURED_DIVERGENCE if math.isclose(k[0], dt) and math.isclose(k[1], arm)),
+        None,
+    ))  # fmt: skip
+    if rate == 0.0 or any(
+        r == 0.0 and dt <= t * (1 + 1e-9) and arm >= a - 1e-12
+        for (t, a), r in MEASURED_DIVERGENCE.items()
+    ):
+        return None
+    where = f"timestep {dt:.4g} s, armature {arm:g}"
+    if rate is not None:
+        return (
+            f"physics at {where} diverged on {100 * rate:.0f} % of envs under random PD targets "
+            "(U(+-1 rad), benchmarks/physics_stability.py); training may lose envs to it"
+        )
+    return (
+        f"physics at {where} is not known to be stable for this humanoid (no setting measured "
+        "stable has a timestep as large and an armature as small; see polymimic/sim/cpu.py): "
+        "check it with benchmarks/physics_stability.py"
+    )
+
+
 def make_sim(
     num_envs: int,
     config: SimConfig | None = None,
@@ -162,7 +207,11 @@ def make_sim(
     **kwargs,
 ):
     """A physics backend by name: ``"cpu"`` (mujoco.batch, float64) or ``"warp"`` (MuJoCo
-    Warp, float32, on ``device``: default ``cuda:<LOCAL_RANK>``). ``kwargs`` go to WarpSim."""
+    Warp, float32, on ``device``: default ``cuda:<LOCAL_RANK>``). ``kwargs`` go to WarpSim.
+    A setting not known to be stable is warned about (:func:`stability_warning`)."""
+    note = stability_warning(config or SimConfig())
+    if note:
+        log.warning(note)
     if backend == "cpu":
         if device not in (None, "cpu"):
             raise UserError(f"the cpu backend runs on device 'cpu', got '{device}'")
