@@ -89,17 +89,25 @@ def _cmd_motions_import(args) -> None:
 
     if args.out or not args.sources:  # before any retarget; then a killed import's leftovers
         remove_stale_tmp(check_output_dir(args.out or import_dir()))
+    each = {"keep_going": args.keep_going, "progress": True}
     if not args.sources:
-        written = import_shipped(out_dir=Path(args.out) if args.out else import_dir())
+        result = import_shipped(out_dir=Path(args.out) if args.out else import_dir(), **each)
     else:
         if not args.out:
             raise UserError("--out DIR is required when importing your own files")
-        written = import_paths(
+        result = import_paths(
             [Path(s) for s in args.sources], Path(args.out), fps=args.fps, fps_in=args.fps_in,
-            up=args.up, licence=args.licence,
+            up=args.up, licence=args.licence, **each,
         )  # fmt: skip
-    for path in written:
+    for path in result.written:
         print(f"wrote {path}")
+    for _, reason in result.failed:
+        print(f"polymimic: failed: {reason}", file=sys.stderr)
+    if result.failed:
+        raise UserError(
+            f"{len(result.failed)} source(s) failed to import (listed above); the other "
+            f"sources' {len(result.written)} clip(s) are written"
+        )
 
 
 def _cmd_motions_export(args) -> None:
@@ -188,6 +196,11 @@ def build_parser() -> argparse.ArgumentParser:
     mi.add_argument(
         "--licence", help="the sources' licence / attribution, recorded in each clip's meta"
     )
+    mi.add_argument(
+        "--keep-going", action="store_true",
+        help="write the sources that import and list the ones that fail, then exit 2 "
+        "(default: one bad source writes nothing)",
+    )  # fmt: skip
     mi.set_defaults(func=_cmd_motions_import)
     me = msub.add_parser("export", help="write a clip as an AMASS SMPL-H or SMPL-X npz")
     me.add_argument("clip", help="clip name or .npz path")

@@ -7,8 +7,10 @@ import numpy as np
 import pytest
 import torch
 
+from polymimic.cli import main
 from polymimic.dataset import SHIPPED_DATA
 from polymimic.errors import UserError
+from polymimic.motion import importer
 from polymimic.motion.bvh import crop_resample, parse_bvh_text, read_bvh, to_motion
 from polymimic.motion.importer import import_file, import_paths
 
@@ -192,19 +194,72 @@ def test_bad_input_names_file_and_writes_nothing(tmp_path, case):
     assert not out.exists() or not any(out.iterdir())
 
 
-def test_nothing_written_when_any_input_is_bad(tmp_path):
-    """A good ACCAD snippet sorted before a bad file: the import fails and writes no file."""
+def _walk_snippet(frames: int = 8) -> str:
+    """The first frames of the shipped walk take: a good ACCAD BVH that imports in moments."""
     lines = (RAW / "Female1_B03_Walk1.bvh").read_text().splitlines()
     m = lines.index("MOTION")
-    good = lines[: m + 1] + ["Frames:\t8", lines[m + 2]] + lines[m + 3 : m + 11]
+    return "\n".join(lines[: m + 1] + [f"Frames:\t{frames}", lines[m + 2]]
+                     + lines[m + 3 : m + 3 + frames]) + "\n"  # fmt: skip
+
+
+def test_nothing_written_when_any_input_is_bad(tmp_path):
+    """A good ACCAD snippet sorted before a bad file: the import fails and writes no file."""
     src = tmp_path / "in"
     src.mkdir()
-    (src / "a_good.bvh").write_text("\n".join(good) + "\n")
+    (src / "a_good.bvh").write_text(_walk_snippet())
     (src / "b_bad.bvh").write_text(BAD_CASES["nan"][0])
     out = tmp_path / "out"
     with pytest.raises(UserError, match="b_bad.bvh: NaN"):
         import_paths([src], out)
     assert not out.exists() or not any(out.iterdir())
+
+
+def test_keep_going_writes_the_good_sources_and_lists_each_bad_one(tmp_path, capsys):
+    """Good, corrupt, good, a name clash: --keep-going writes both good clips, names each
+    failure on one line and exits 2; the progress bar shows the files and the frame rate."""
+    src = tmp_path / "in"
+    (src / "sub").mkdir(parents=True)
+    (src / "a_good.bvh").write_text(_walk_snippet())
+    (src / "b_bad.bvh").write_text(BAD_CASES["truncated"][0])
+    (src / "c_good.bvh").write_text(_walk_snippet(6))
+    (src / "sub" / "a_good.bvh").write_text(_walk_snippet())  # the same clip name again
+    out = tmp_path / "out"
+    assert main(["motions", "import", str(src), "--out", str(out), "--keep-going"]) == 2
+    captured = capsys.readouterr()
+    assert sorted(p.name for p in out.iterdir()) == ["a_good.npz", "c_good.npz"]
+    assert captured.out.splitlines() == [
+        f"wrote {out / 'a_good.npz'}",
+        f"wrote {out / 'c_good.npz'}",
+    ]
+    failures = [line for line in captured.err.splitlines() if line.startswith("polymimic: failed")]
+    assert len(failures) == 2
+    assert f"{src / 'b_bad.bvh'}: " in failures[0] and "truncated" in failures[0]
+    assert "name clash" in failures[1] and str(src / "sub" / "a_good.bvh") in failures[1]
+    assert "polymimic: error: 2 source(s) failed to import" in captured.err
+    assert "c_good.bvh" in captured.err and "frames/s" in captured.err  # the bar
+    # without --keep-going the same folder writes nothing
+    assert main(["motions", "import", str(src), "--out", str(tmp_path / "none")]) == 2
+    assert not (tmp_path / "none").exists() or not any((tmp_path / "none").iterdir())
+
+
+def test_keep_going_records_an_internal_error_and_goes_on(tmp_path, monkeypatch):
+    src = tmp_path / "in"
+    src.mkdir()
+    for name in ("a", "b"):
+        (src / f"{name}.bvh").write_text(_walk_snippet())
+    real = importer.import_clips
+
+    def crash_on_a(path, *args, **kwargs):
+        if path.stem == "a":
+            raise RuntimeError("boom")
+        return real(path, *args, **kwargs)
+
+    monkeypatch.setattr(importer, "import_clips", crash_on_a)
+    result = import_paths([src], tmp_path / "out", keep_going=True)
+    assert [p.name for p in result.written] == ["b.npz"]
+    assert result.failed == [(src / "a.bvh", "internal error: RuntimeError: boom")]
+    with pytest.raises(RuntimeError, match="boom"):  # the all-or-nothing rule
+        import_paths([src], tmp_path / "out2")
 
 
 def _nested(depth: int) -> str:

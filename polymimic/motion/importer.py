@@ -8,7 +8,13 @@ own ``licence`` / ``attribution`` keys, or ``--licence``, else "unknown".
 
 from __future__ import annotations
 
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
+
+from tqdm import tqdm
 
 from polymimic.dataset import ClipSpec, clips_dir, load_spec
 from polymimic.errors import UserError
@@ -104,6 +110,63 @@ def expand_sources(sources: list[Path], suffixes=SUFFIXES) -> list[Path]:
     return files
 
 
+@dataclass
+class ImportResult:
+    """What an import wrote, and (with ``keep_going``) the sources it could not import."""
+
+    written: list[Path]
+    failed: list[tuple[Path, str]]  # (source, one-line reason naming it)
+
+
+def _read_each(
+    jobs: list[tuple[Path, Callable[[], list[Clip]]]], keep_going: bool, progress: bool
+) -> tuple[list[Clip], list[tuple[Path, str]]]:
+    """Run each source's reader in order under a progress bar over the files (the file being
+    read, and the frames per second so far); refuse two sources that give the same clip name.
+    Without ``keep_going`` the first failure raises; with it each failure is recorded and the
+    next source is read."""
+    by_name: dict[str, Path] = {}
+    clips: list[Clip] = []
+    failed: list[tuple[Path, str]] = []
+    frames, seconds = 0, 0.0
+    with tqdm(jobs, desc="import", unit="file", disable=not progress, dynamic_ncols=True) as bar:
+        for source, read in bar:
+            rate = f", {frames / seconds:.0f} frames/s" if seconds else ""
+            bar.set_postfix_str(f"{source.name}{rate}")
+            t0 = time.perf_counter()
+            try:
+                read_clips = read()
+                for clip in read_clips:
+                    if clip.name in by_name:
+                        raise UserError(
+                            f"name clash: {by_name[clip.name]} and {source} both give the clip "
+                            f"'{clip.name}'; import them separately or rename one"
+                        )
+            except Exception as e:
+                if not keep_going:
+                    raise
+                reason = (
+                    str(e)
+                    if isinstance(e, UserError)
+                    else f"internal error: {type(e).__name__}: {e}"
+                )
+                failed.append((source, " ".join(reason.split())))
+                continue
+            seconds += time.perf_counter() - t0
+            frames += sum(c.num_frames for c in read_clips)
+            by_name.update((c.name, source) for c in read_clips)
+            clips.extend(read_clips)
+    return clips, failed
+
+
+def _read_licensed(path: Path, licence: str | None, **options) -> list[Clip]:
+    return [set_licence(c, licence) for c in import_clips(path, **options)]
+
+
+def _write_all(clips: list[Clip], out_dir: Path) -> list[Path]:
+    return [save_clip(c, out_dir / f"{c.name}.npz") for c in clips]
+
+
 def import_paths(
     sources: list[Path],
     out_dir: Path,
@@ -111,24 +174,18 @@ def import_paths(
     fps_in: float | None = None,
     up: str = "auto",
     licence: str | None = None,
-) -> list[Path]:
+    keep_going: bool = False,
+    progress: bool = False,
+) -> ImportResult:
     """Import files or folders into out_dir/<name>.npz, each clip with its licence (see
     :func:`set_licence`). The output folder is checked first, all inputs are read before any
-    write, and two sources that would write the same clip are refused."""
+    write, and two sources that would write the same clip are refused. Without ``keep_going``
+    one bad source writes nothing; with it the others are written and the bad ones listed."""
     out_dir = check_output_dir(out_dir)
     files = expand_sources(sources)
-    by_name: dict[str, Path] = {}
-    clips = []
-    for f in files:
-        for clip in import_clips(f, fps=fps, fps_in=fps_in, up=up):
-            if clip.name in by_name:
-                raise UserError(
-                    f"name clash: {by_name[clip.name]} and {f} both give the clip "
-                    f"'{clip.name}'; import them separately or rename one"
-                )
-            by_name[clip.name] = f
-            clips.append(set_licence(clip, licence))
-    return [save_clip(c, out_dir / f"{c.name}.npz") for c in clips]
+    jobs = [(f, partial(_read_licensed, f, licence, fps=fps, fps_in=fps_in, up=up)) for f in files]
+    clips, failed = _read_each(jobs, keep_going, progress)
+    return ImportResult(_write_all(clips, out_dir), failed)
 
 
 def import_spec(spec: ClipSpec, fps: float = 30.0) -> Clip:
@@ -137,13 +194,19 @@ def import_spec(spec: ClipSpec, fps: float = 30.0) -> Clip:
     return clip
 
 
-def import_shipped(out_dir: Path | None = None) -> list[Path]:
-    """Import every clip named in the dataset spec into the data folder's clips/ (or out_dir)."""
+def _read_attributed(spec: ClipSpec, attribution: str) -> list[Clip]:
+    clip = import_spec(spec)
+    clip.meta["attribution"] = attribution
+    return [clip]
+
+
+def import_shipped(
+    out_dir: Path | None = None, keep_going: bool = False, progress: bool = False
+) -> ImportResult:
+    """Import every clip named in the dataset spec into the data folder's clips/ (or out_dir);
+    ``keep_going`` and ``progress`` as for :func:`import_paths`."""
     specs, attribution = load_spec()
     out_dir = check_output_dir(Path(out_dir) if out_dir else clips_dir())
-    written = []
-    for spec in specs:
-        clip = import_spec(spec)
-        clip.meta["attribution"] = attribution
-        written.append(save_clip(clip, out_dir / f"{spec.name}.npz"))
-    return written
+    jobs = [(s.source, partial(_read_attributed, s, attribution)) for s in specs]
+    clips, failed = _read_each(jobs, keep_going, progress)
+    return ImportResult(_write_all(clips, out_dir), failed)
