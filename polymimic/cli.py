@@ -67,19 +67,24 @@ def _cmd_motions_list(args) -> None:
             row = {"name": spec.name, "source": str(spec.source.name)}
             if spec.start_s is not None or spec.end_s is not None:
                 row["crop_s"] = [spec.start_s, spec.end_s]
+            row.update((k, v) for k in ("family", "retarget_note") if (v := getattr(spec, k)))
             rows.append(_clip_row(clips_dir() / f"{spec.name}.npz", row))
     if args.json:
         print(json.dumps(rows, indent=2))
         return
-    print(f"{'name':<15} {'frames':>6} {'seconds':>8}  {'licence':<12}  source")
+    width = max([15, *(len(r["name"]) for r in rows)])
+    print(f"{'name':<{width}} {'family':<9} {'frames':>6} {'seconds':>8}  {'licence':<12}  source")
     for r in rows:
         frames = r.get("frames", "-")
         secs = f"{r['seconds']:.2f}" if "seconds" in r else "-"
         crop = f"  (crop {r['crop_s'][0]}-{r['crop_s'][1]} s)" if "crop_s" in r else ""
         status = f"  [{r['status']}]" if "status" in r else ""
         licence = r.get("licence", "-")
-        print(f"{r['name']:<15} {frames:>6} {secs:>8}  {licence:<12}  {r.get('source', '-')}"
-              f"{crop}{status}")  # fmt: skip
+        print(f"{r['name']:<{width}} {r.get('family', '-'):<9} {frames:>6} {secs:>8}  "
+              f"{licence:<12}  {r.get('source', '-')}{crop}{status}")  # fmt: skip
+    for r in rows:
+        if "retarget_note" in r:
+            print(f"{r['name']}: misses a retarget goal, still usable: {r['retarget_note']}")
 
 
 def _cmd_motions_import(args) -> None:

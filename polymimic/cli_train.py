@@ -21,8 +21,10 @@ def checkpoint_arg(text: str) -> Path:
 
 
 def _check_clips(names) -> list[str]:
-    from polymimic.dataset import resolve_clip
+    """Clip names, each group of the dataset spec replaced by its clips, each clip checked."""
+    from polymimic.dataset import expand_clips, resolve_clip
 
+    names = expand_clips(names)
     for n in names:
         resolve_clip(n)  # raises a one-line UserError for unknown / missing clips
     return list(names)

@@ -56,17 +56,23 @@ class ClipSpec:
     source: Path  # absolute path of the raw file
     start_s: float | None = None
     end_s: float | None = None
+    family: str = ""  # the kind of motion (walk, turn, run, ...), for splits and tables
+    retarget_note: str = ""  # why the clip misses a retarget goal (it is still usable)
+
+
+def _read_spec(path: Path) -> dict:
+    try:
+        return tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise UserError(f"{path}: dataset spec not found") from None
+    except tomllib.TOMLDecodeError as e:
+        raise UserError(f"{path}: not valid TOML ({e})") from None
 
 
 def load_spec(path: Path | None = None) -> tuple[list[ClipSpec], str]:
     """The clip list and the attribution text of a dataset spec file."""
     path = Path(path) if path else spec_path()
-    try:
-        raw = tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise UserError(f"{path}: dataset spec not found") from None
-    except tomllib.TOMLDecodeError as e:
-        raise UserError(f"{path}: not valid TOML ({e})") from None
+    raw = _read_spec(path)
     specs = []
     for i, entry in enumerate(raw.get("clip", [])):
         if "name" not in entry or "source" not in entry:
@@ -77,6 +83,8 @@ def load_spec(path: Path | None = None) -> tuple[list[ClipSpec], str]:
                 source=(path.parent / entry["source"]).resolve(),
                 start_s=entry.get("start_s"),
                 end_s=entry.get("end_s"),
+                family=str(entry.get("family", "")),
+                retarget_note=str(entry.get("retarget_note", "")),
             )
         )
     names = [s.name for s in specs]
@@ -89,6 +97,54 @@ def clip_names() -> list[str]:
     return [s.name for s in load_spec()[0]]
 
 
+def clip_groups(path: Path | None = None) -> dict[str, tuple[str, ...]]:
+    """The spec's ``[groups]``, each resolved to its clip names: a group is a list of clip
+    names, or ``{of = "GROUP", without = "GROUP"}`` (the first group's clips less the
+    second's, in order)."""
+    path = Path(path) if path else spec_path()
+    raw = _read_spec(path)
+    clips = {entry.get("name") for entry in raw.get("clip", [])}
+    table = raw.get("groups", {})
+    resolved: dict[str, tuple[str, ...]] = {}
+
+    def resolve(name: str, seen: tuple[str, ...]) -> tuple[str, ...]:
+        if name in resolved:
+            return resolved[name]
+        if name not in table:
+            raise UserError(f"{path}: group '{seen[-1]}' names '{name}', which is no group")
+        if name in seen:
+            raise UserError(f"{path}: group '{name}' is defined through itself")
+        group = table[name]
+        if isinstance(group, dict):
+            if set(group) != {"of", "without"}:
+                raise UserError(f"{path}: group '{name}' needs exactly 'of' and 'without'")
+            left = set(resolve(group["without"], (*seen, name)))
+            members = tuple(c for c in resolve(group["of"], (*seen, name)) if c not in left)
+        else:
+            if not isinstance(group, list) or not all(isinstance(c, str) for c in group):
+                raise UserError(f"{path}: group '{name}' must be a list of clip names")
+            unknown = [c for c in group if c not in clips]
+            if unknown:
+                raise UserError(f"{path}: group '{name}' names unknown clip(s) {unknown}")
+            members = tuple(dict.fromkeys(group))
+        resolved[name] = members
+        return members
+
+    for name in table:
+        if name in clips:
+            raise UserError(f"{path}: '{name}' is both a clip and a group")
+        resolve(name, ())
+    return resolved
+
+
+def expand_clips(names) -> tuple[str, ...]:
+    """Clip names with each group name (see :func:`clip_groups`) replaced by its clips, each
+    clip once, in order. Without a dataset spec there are no groups."""
+    groups = clip_groups() if spec_path().is_file() else {}
+    expanded = (c for name in names for c in groups.get(name, (name,)))
+    return tuple(dict.fromkeys(expanded))
+
+
 def resolve_clip(name_or_path: str) -> Path:
     """A clip name from the spec, or a path to a clip file, -> the clip file's path."""
     p = Path(name_or_path)
@@ -98,6 +154,8 @@ def resolve_clip(name_or_path: str) -> Path:
         return p
     names = clip_names()
     if name_or_path not in names:
+        if name_or_path in clip_groups():
+            raise UserError(f"'{name_or_path}' is a group of clips; name one clip here")
         raise UserError(
             f"clip '{name_or_path}' is not in the dataset spec {spec_path()} "
             f"(known: {', '.join(names)})"

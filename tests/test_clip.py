@@ -18,6 +18,8 @@ from polymimic.motion.clip import (
     Clip,
     ClipError,
     clip_from_qpos,
+    finite_difference_qvel,
+    forward_kinematics,
     load_clip,
     save_clip,
 )
@@ -138,18 +140,30 @@ def test_qpos_reproduces_stored_body_poses(model, any_clip):
         np.testing.assert_allclose(np.linalg.norm(q, axis=-1), 1.0, atol=1e-9)
 
 
-def test_stored_velocities_match_finite_differences(any_clip):
-    pos, lin, dt = any_clip.body_pos, any_clip.body_lin_vel, any_clip.dt
+def test_stored_velocities_follow_the_velocity_rule(model, any_clip):
+    """qvel is the central difference of qpos, body velocities are MuJoCo's at (qpos, qvel)."""
+    np.testing.assert_allclose(
+        any_clip.qvel, finite_difference_qvel(model, any_clip.qpos, any_clip.fps), atol=1e-9
+    )
+    _, _, lin, ang, _ = forward_kinematics(model, any_clip.qpos, any_clip.qvel)
+    np.testing.assert_allclose(any_clip.body_lin_vel, lin, atol=1e-9)
+    np.testing.assert_allclose(any_clip.body_ang_vel, ang, atol=1e-9)
+
+
+def test_stored_velocities_match_finite_differences(clip):
+    """The rule's velocities are world-frame body velocities: close to finite differences of
+    the stored poses on a smooth motion (fast real takes at 30 fps differ by their jerk)."""
+    pos, lin, dt = clip.body_pos, clip.body_lin_vel, clip.dt
     fd = (pos[2:] - pos[:-2]) / (2 * dt)  # central, interior frames
     err = np.linalg.norm(fd - lin[1:-1], axis=-1)
     speed = np.linalg.norm(fd, axis=-1)
     assert np.all(err <= 0.05 + 0.05 * speed), float(err.max())
     # angular velocity: world-frame rotation between the neighbouring frames
-    r = Rotation.from_quat(any_clip.body_quat.reshape(-1, 4), scalar_first=True)
-    r = r.as_matrix().reshape(*any_clip.body_quat.shape[:2], 3, 3)
+    r = Rotation.from_quat(clip.body_quat.reshape(-1, 4), scalar_first=True)
+    r = r.as_matrix().reshape(*clip.body_quat.shape[:2], 3, 3)
     rel = np.einsum("tbij,tbkj->tbik", r[2:], r[:-2])  # R(t+1) R(t-1)^T
     fd_ang = Rotation.from_matrix(rel.reshape(-1, 3, 3)).as_rotvec().reshape(fd.shape) / (2 * dt)
-    err = np.linalg.norm(fd_ang - any_clip.body_ang_vel[1:-1], axis=-1)
+    err = np.linalg.norm(fd_ang - clip.body_ang_vel[1:-1], axis=-1)
     ang_speed = np.linalg.norm(fd_ang, axis=-1)
     assert np.all(err <= 0.1 + 0.05 * ang_speed), float(err.max())
 
@@ -178,17 +192,15 @@ def _lowest_point(model, qpos) -> float:
     data = mujoco.MjData(model)
     data.qpos[:] = qpos
     mujoco.mj_kinematics(model, data)
-    low = np.inf
-    for g in humanoid.humanoid_geom_ids(model):
-        c, rmat, size = data.geom_xpos[g], data.geom_xmat[g].reshape(3, 3), model.geom_size[g]
-        if model.geom_type[g] == mujoco.mjtGeom.mjGEOM_BOX:
-            signs = np.array(np.meshgrid([-1, 1], [-1, 1], [-1, 1])).reshape(3, -1).T
-            corners = c + (signs * size) @ rmat.T
-            low = min(low, corners[:, 2].min())
-        else:
-            ends = c + np.outer([-1, 1], rmat[:, 2] * size[1])
-            low = min(low, ends[:, 2].min() - size[0])
-    return low
+    ids = np.array(humanoid.humanoid_geom_ids(model))
+    c, size = data.geom_xpos[ids], model.geom_size[ids]
+    rmat = data.geom_xmat[ids].reshape(-1, 3, 3)
+    box = model.geom_type[ids] == mujoco.mjtGeom.mjGEOM_BOX
+    signs = np.array(np.meshgrid([-1, 1], [-1, 1], [-1, 1])).reshape(3, -1).T  # (8, 3)
+    corners_z = c[box, None, 2] + np.einsum("kj,gj,gj->gk", signs, size[box], rmat[box, 2])
+    axis_z = rmat[~box, 2, 2] * size[~box, 1]  # z of a capsule's half axis
+    ends_z = c[~box, None, 2] + np.outer(axis_z, [-1, 1]) - size[~box, None, 0]
+    return min(corners_z.min(initial=np.inf), ends_z.min(initial=np.inf))
 
 
 def test_floor_placement_puts_lowest_point_at_zero(model, any_clip):

@@ -271,15 +271,25 @@ def test_mosh_pickles_both_layouts_and_y_up(tmp_path, walk):
 # up axis
 
 
+# The y-up twins the detection leaves undecided (then z is assumed), with the cues' votes: in a
+# y-up crawl the floor says y and the head ahead of the feet (source z) says z; getting up from
+# the floor travels too little for the floor cue, and a lying body gives no upright verdict.
+CRAWL_VOTES = {"floor": {"y"}, "upright": {"z"}}
+UNDECIDED_Y_UP_TWINS = {
+    "crawl": CRAWL_VOTES,
+    "crawl_backwards": CRAWL_VOTES,
+    "lie_to_crouch": {"floor": set(), "upright": set()},
+}
+
+
 def test_up_axis_detected_on_every_shipped_clip_and_its_y_up_twin(model):
     for path in sorted(clips_dir().glob("*.npz")):
         clip = load_clip(path)
         for source_up, turn in (("z", np.eye(3)), ("y", Z_UP_TO_Y_UP.as_matrix())):
             qpos = upaxis.rotate_world(clip.qpos, turn)
             evidence = upaxis.up_evidence(upaxis.body_positions(qpos, model))
-            if (path.stem, source_up) == ("crawl", "y"):
-                # the floor says y, the head ahead of the feet (source z) says z: undecided
-                assert upaxis.votes(evidence) == {"floor": {"y"}, "upright": {"z"}}
+            if source_up == "y" and path.stem in UNDECIDED_Y_UP_TWINS:
+                assert upaxis.votes(evidence) == UNDECIDED_Y_UP_TWINS[path.stem]
                 assert upaxis.detect_up(evidence) is None
                 _, info = upaxis.orient_z_up(qpos, "auto", model=model)
                 assert info["source_up"] == "z" and info["how"].startswith("assumed")

@@ -2,8 +2,10 @@
 from another directory, evaluates a shipped expert to its committed numbers and writes only there.
 """
 
+import hashlib
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -13,16 +15,26 @@ from pathlib import Path
 import pytest
 
 from polymimic.cli import main
+from polymimic.configs import apply_overrides
 from polymimic.dataset import (
+    PAPER_CLIPS,
     SHIPPED_DATA,
     SHIPPED_EXPERTS,
+    clip_groups,
     clips_dir,
     demo_policy,
+    expand_clips,
     import_dir,
     load_spec,
     released_models,
     resolve_checkpoint,
+    resolve_clip,
 )
+from polymimic.errors import UserError
+from polymimic.learn.config import make_config
+from polymimic.learn.pipeline import PIPELINE_PRESETS
+from polymimic.motion.clip import load_clip
+from polymimic.motion.quality import check_shipped
 
 REPO = Path(__file__).resolve().parent.parent
 PACKAGE = REPO / "polymimic"
@@ -136,3 +148,93 @@ def test_motions_import_writes_to_the_data_folder_or_cwd_never_the_package(tmp_p
     assert main(["motions", "import"]) == 0
     assert sorted(p.name for p in (data / "clips").iterdir()) == ["stand.npz"]
     assert sorted(p.name for p in tmp_path.iterdir()) == ["data"]
+
+
+# The seven clips the committed models were trained and evaluated on: name -> (source, crop).
+TABLE1_CLIPS = {
+    "walk": ("Female1_B03_Walk1.bvh", (None, None)),
+    "skip_to_walk": ("Female1_B27_SkipToWalk1.bvh", (None, None)),
+    "skip_to_stand": ("Female1_A15_SkipToStand.bvh", (None, None)),
+    "crouch": ("Female1_A07_Crouch.bvh", (None, None)),
+    "crouch_to_lie": ("Female1_A08_CrouchToLie.bvh", (None, None)),
+    "swing": ("Female1_A03_SwingT2.bvh", (None, None)),
+    "crawl": ("Female1_A11_CrawlForward.bvh", (0.0, 5.0)),
+}
+
+
+def test_the_spec_names_every_shipped_accad_take_once_and_keeps_table1s_clips():
+    specs, _ = load_spec(SHIPPED_DATA / "dataset.toml")
+    raw = sorted((SHIPPED_DATA / "raw" / "accad_female1").glob("*.bvh"))
+    assert len(raw) == 31 and sorted(s.source for s in specs) == raw
+    assert clip_groups(SHIPPED_DATA / "dataset.toml")["accad31"] == tuple(s.name for s in specs)
+    assert all(s.family for s in specs)
+    by_name = {s.name: s for s in specs}
+    for name, (source, crop) in TABLE1_CLIPS.items():
+        spec = by_name[name]
+        assert (spec.source.name, (spec.start_s, spec.end_s)) == (source, crop), name
+    assert set(PAPER_CLIPS) < set(TABLE1_CLIPS)
+
+
+def test_every_clip_of_the_spec_resolves_and_loads_as_imported_from_its_source():
+    specs, attribution = load_spec(SHIPPED_DATA / "dataset.toml")
+    for spec in specs:
+        clip = load_clip(resolve_clip(spec.name))
+        assert clip.name == spec.name and clip.meta["dataset_source"] == spec.source.name
+        assert clip.meta["source_sha256"] == hashlib.sha256(spec.source.read_bytes()).hexdigest()
+        assert clip.meta["crop_s"] == [spec.start_s, spec.end_s]
+        assert clip.meta["attribution"] == attribution and clip.fps == 30.0
+
+
+def test_a_clip_that_misses_a_retarget_goal_says_why_and_the_others_meet_them():
+    """Checked on two short clips: `run` misses only the skating goal and carries the note."""
+    specs = {s.name: s for s in load_spec(SHIPPED_DATA / "dataset.toml")[0]}
+    assert [n for n, s in specs.items() if s.retarget_note] == ["run"]
+    assert "skating" in specs["run"].retarget_note
+    rows = {r["name"]: r for r in check_shipped(["run", "stand"])}
+    assert [g for g, ok in rows["run"]["goals"].items() if not ok] == ["skating"]
+    assert rows["stand"]["ok"]
+
+
+def test_leave_out_split_spans_the_families_and_is_disjoint_from_training():
+    groups = clip_groups(SHIPPED_DATA / "dataset.toml")
+    held_out, train = groups["accad31_held_out"], groups["accad31_train"]
+    assert len(held_out) >= 6 and not set(held_out) & set(train)
+    assert sorted(held_out + train) == sorted(groups["accad31"])
+    assert not set(held_out) & set(TABLE1_CLIPS)
+    family = {s.name: s.family for s in load_spec(SHIPPED_DATA / "dataset.toml")[0]}
+    assert len({family[c] for c in held_out}) == len(held_out)  # one per family
+    for c in held_out:  # each leaves at least two takes of its family in training
+        assert sum(family[t] == family[c] for t in train) >= 2, c
+    doc = (REPO / "results" / "accad31_leave_out.md").read_text()
+    assert sorted(re.findall(r"\| `(\w+)` \|", doc)) == sorted(held_out)
+
+
+def test_clip_groups_expand_in_configs_and_on_the_command_line(tmp_path, monkeypatch, capsys):
+    data = tmp_path / "data"
+    data.mkdir()
+    spec = "".join(f'[[clip]]\nname = "{n}"\nsource = "raw/{n}.bvh"\n' for n in "abc")
+    groups = '[groups]\nall = ["a", "b", "c", "a"]\nsome = ["c", "b"]\n'
+    rest = 'rest = {of = "all", without = "some"}\n'
+    (data / "dataset.toml").write_text(spec + groups + rest)
+    monkeypatch.setenv("POLYMIMIC_DATA", str(data))
+    assert clip_groups() == {"all": ("a", "b", "c"), "some": ("c", "b"), "rest": ("a",)}
+    assert expand_clips(["some", "a", "b"]) == ("c", "b", "a")
+    assert make_config("tiny", ["clips=rest"]).clips == ("a",)
+    pipeline = apply_overrides(PIPELINE_PRESETS["smoke"], ["clips=some"])
+    assert pipeline.clips == ("c", "b")
+    with pytest.raises(UserError, match="'some' is a group of clips"):
+        resolve_clip("some")
+    assert main(["eval", "--checkpoint", str(tmp_path / "x.pt"), "--clips", "rest"]) == 2
+    assert "a.npz: clip 'a' is not imported yet" in capsys.readouterr().err  # expanded
+    for bad, message in (
+        ('bad = ["a", "z"]', "unknown clip"),
+        ('a = ["b"]', "both a clip and a group"),
+        ('x = {of = "y", without = "some"}\ny = {of = "x", without = "some"}', "through itself"),
+        ('x = {of = "nope", without = "some"}', "'nope', which is no group"),
+        ('x = {of = "all"}', "exactly 'of' and 'without'"),
+    ):
+        (data / "dataset.toml").write_text(spec + groups + bad + "\n")
+        with pytest.raises(UserError, match=message):
+            clip_groups()
+    (data / "dataset.toml").unlink()
+    assert expand_clips(["all"]) == ("all",)  # no spec, no groups

@@ -12,6 +12,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from polymimic.configs import Config, apply_overrides, from_dict, merge, param, to_dict
+from polymimic.dataset import expand_clips
 from polymimic.env.tracking import TrackingEnvConfig
 from polymimic.errors import UserError
 from polymimic.learn.ppo import PPOConfig
@@ -37,6 +38,7 @@ class RunConfig(Config):
     policy: PolicyConfig = param(factory=PolicyConfig)
 
     def check(self) -> None:
+        self.clips = expand_clips(self.clips)  # a group of the dataset spec -> its clips
         if not self.clips:
             raise UserError(f"{type(self).__name__}.clips: at least one clip is needed")
         if self.env.seed != 0:  # one seed per run: the environment's is derived from it

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from polymimic.configs import Config, apply_overrides, from_dict, merge, param, to_dict
-from polymimic.dataset import PAPER_CLIPS, SHIPPED_EXPERTS
+from polymimic.dataset import PAPER_CLIPS, SHIPPED_EXPERTS, expand_clips
 from polymimic.errors import UserError
 from polymimic.eval.core import PerturbedEvalConfig
 from polymimic.eval.evaluate import evaluate_checkpoint
@@ -56,6 +56,9 @@ class PipelinePreset(Config):
     distill: DistillConfig = param(factory=DistillConfig)
     finetune: TrainConfig = param(factory=TrainConfig)
     scratch: TrainConfig = param(factory=TrainConfig)
+
+    def check(self) -> None:
+        self.clips = expand_clips(self.clips)  # a group of the dataset spec -> its clips
 
 
 def _pipeline_preset(clips, expert, distill, ppo, finetune: dict, scratch: dict) -> PipelinePreset:
