@@ -1,5 +1,6 @@
 """BVH parser, forward kinematics, axis conversion, crop/resample and bad-input handling."""
 
+import sys
 import time
 import tracemalloc
 
@@ -214,9 +215,10 @@ def test_nothing_written_when_any_input_is_bad(tmp_path):
     assert not out.exists() or not any(out.iterdir())
 
 
-def test_keep_going_writes_the_good_sources_and_lists_each_bad_one(tmp_path, capsys):
+def test_keep_going_writes_the_good_sources_and_lists_each_bad_one(tmp_path, capsys, monkeypatch):
     """Good, corrupt, good, a name clash: --keep-going writes both good clips, names each
-    failure on one line and exits 2; the progress bar shows the files and the frame rate."""
+    failure on one line and exits 2; on a terminal a bar shows the files and the frame rate."""
+    monkeypatch.setattr(sys.stderr, "isatty", lambda: True)
     src = tmp_path / "in"
     (src / "sub").mkdir(parents=True)
     (src / "a_good.bvh").write_text(_walk_snippet())
@@ -237,9 +239,11 @@ def test_keep_going_writes_the_good_sources_and_lists_each_bad_one(tmp_path, cap
     assert "name clash" in failures[1] and str(src / "sub" / "a_good.bvh") in failures[1]
     assert "polymimic: error: 2 source(s) failed to import" in captured.err
     assert "c_good.bvh" in captured.err and "frames/s" in captured.err  # the bar
-    # without --keep-going the same folder writes nothing
+    # without --keep-going the same folder writes nothing; off a terminal, no bar
+    monkeypatch.undo()
     assert main(["motions", "import", str(src), "--out", str(tmp_path / "none")]) == 2
     assert not (tmp_path / "none").exists() or not any((tmp_path / "none").iterdir())
+    assert capsys.readouterr().err.startswith(f"polymimic: error: {src / 'b_bad.bvh'}: ")
 
 
 def test_keep_going_records_an_internal_error_and_goes_on(tmp_path, monkeypatch):

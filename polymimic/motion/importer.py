@@ -121,15 +121,16 @@ class ImportResult:
 def _read_each(
     jobs: list[tuple[Path, Callable[[], list[Clip]]]], keep_going: bool, progress: bool
 ) -> tuple[list[Clip], list[tuple[Path, str]]]:
-    """Run each source's reader in order under a progress bar over the files (the file being
-    read, and the frames per second so far); refuse two sources that give the same clip name.
-    Without ``keep_going`` the first failure raises; with it each failure is recorded and the
-    next source is read."""
+    """Run each source's reader in order (with ``progress``, under a bar over the files on a
+    terminal: the file being read, the frames per second so far); refuse two sources that give
+    the same clip name. Without ``keep_going`` the first failure raises; with it each failure
+    is recorded and the next source is read."""
     by_name: dict[str, Path] = {}
     clips: list[Clip] = []
     failed: list[tuple[Path, str]] = []
     frames, seconds = 0, 0.0
-    with tqdm(jobs, desc="import", unit="file", disable=not progress, dynamic_ncols=True) as bar:
+    disable = None if progress else True  # None: tqdm's own rule, a bar on terminals only
+    with tqdm(jobs, desc="import", unit="file", disable=disable, dynamic_ncols=True) as bar:
         for source, read in bar:
             rate = f", {frames / seconds:.0f} frames/s" if seconds else ""
             bar.set_postfix_str(f"{source.name}{rate}")
