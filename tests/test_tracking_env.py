@@ -114,7 +114,9 @@ def test_final_obs_and_reset_rows(library):
 
 
 def test_eval_mode(library2):
-    env = TrackingEnv(library2, 3, TrackingEnvConfig(), eval_mode=True)
+    # reference + U(+-1 rad) targets: far off the clip, inside what the physics holds stably
+    cfg = TrackingEnvConfig(action_mode="residual", residual_scale=1.0)
+    env = TrackingEnv(library2, 3, cfg, eval_mode=True)
     env.reset()
     assert env.clip_ids.tolist() == [0, 1, 0] and torch.all(env.times == 0)
     short = round(library2.durations[1].item() * 30)
