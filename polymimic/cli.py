@@ -228,6 +228,9 @@ def build_parser() -> argparse.ArgumentParser:
     from polymimic import cli_viz
 
     cli_viz.add_commands(sub)
+    from polymimic import cli_track
+
+    cli_track.add_commands(sub)
     return p
 
 

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 from pathlib import Path
 
@@ -109,9 +108,8 @@ def _cmd_eval(args) -> None:
 
 def _cmd_train_unified(args) -> None:
     """train scratch / train finetune: PPO on all clips (stage 3 and its baseline)."""
-    from polymimic.configs import apply_overrides, merge
     from polymimic.dataset import PAPER_CLIPS
-    from polymimic.learn.config import make_config
+    from polymimic.learn.config import finetune_config, make_config
     from polymimic.learn.train import PPOTrainer
 
     kind = args.train_command
@@ -127,11 +125,7 @@ def _cmd_train_unified(args) -> None:
             from polymimic.policy.loader import load_policy
 
             student = load_policy(init)  # validates the file first
-            # its env settings, re-seeded by this run's seed
-            env = dataclasses.replace(student.trained_env_config, seed=0)
-            cfg = merge(cfg, {"policy": student.policy_config, "env": env})
-            cfg = merge(cfg, {"freeze_actor_normalizer": True})
-            cfg = apply_overrides(cfg, args.set)  # --set still wins (e.g. env.backend=warp)
+            cfg = finetune_config(cfg, student, args.set)
         summary = PPOTrainer(cfg, run, init_checkpoint=init, kind=kind).train()
     _report(summary, run)
 

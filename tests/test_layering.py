@@ -78,8 +78,8 @@ LAYERS = [
     {"policy"},
     {"eval"},
     {"learn"},
-    {"viz", "export"},
-    {"cli", "cli_train", "cli_viz"},
+    {"viz", "export", "track"},
+    {"cli", "cli_train", "cli_viz", "cli_track"},
 ]
 
 

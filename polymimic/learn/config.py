@@ -9,6 +9,7 @@ resolved config is stored in every checkpoint and run folder (``config.json``).
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 from polymimic.configs import Config, apply_overrides, from_dict, merge, param, to_dict
@@ -140,6 +141,18 @@ def make_config(preset: str = "cpu", overrides: list[str] | None = None, **field
     (``FIELD=VALUE`` strings, as ``--set`` takes them) applied."""
     cfg = merge(_preset(TRAIN_PRESETS, preset, "training"), fields_)
     return apply_overrides(cfg, overrides)
+
+
+def finetune_config(
+    cfg: TrainConfig, student, overrides: list[str] | None = None, **fields_
+) -> TrainConfig:
+    """The config of a PPO fine-tune of ``student`` (a loaded
+    :class:`~polymimic.policy.loader.Policy`) from ``cfg``: the student's network and env
+    settings (re-seeded by the run's own seed) with its actor's observation statistics kept,
+    then ``fields_`` and ``overrides`` (which still win, e.g. ``env.backend=warp``)."""
+    env = dataclasses.replace(student.trained_env_config, seed=0)
+    cfg = merge(cfg, {"policy": student.policy_config, "env": env, "freeze_actor_normalizer": True})
+    return apply_overrides(merge(cfg, fields_), overrides)
 
 
 def make_distill_config(
