@@ -26,26 +26,33 @@ reference pose is stable either way.
 
 Physics rate (``benchmarks/physics_stability.py``, 64 envs x 3 s from walk's first frame,
 targets = that pose + U(+-a) redrawn each control step; share of envs diverged; raw cost per
-env per control step on the 2-core machine, 2026-12-15, other jobs running):
+env per control step on the 2-core machine with nothing else running, 2026-12-15; the
+armature is added rotor inertia on every hinge, kg m^2):
 
-============================  ========  ======  =======  ==============
-setting (30 Hz control)       U(+-0.5)  U(+-1)  U(+-pi)  us / env step
-============================  ========  ======  =======  ==============
-1/120 s x 4 (default)         0 %       0 %     100 %    117
-1/60 s x 2                    0 %       30 %    100 %    57
-1/60 s x 2, contact tc 0.04   0 %       34 %    100 %    58
-1/60 s x 2, armature 0.05     0 %       6 %     100 %    62
-1/60 s x 2, implicit          0 %       0 %     16 %     150
-1/90 s x 3                    0 %       0 %     100 %    88
-============================  ========  ======  =======  ==============
+====================================  ========  ======  =======  ==============
+setting (30 Hz control)               U(+-0.5)  U(+-1)  U(+-pi)  us / env step
+====================================  ========  ======  =======  ==============
+1/120 s x 4, armature 0.02 (before)   0 %       0 %     100 %    121
+1/60 s x 2, armature 0.02             0 %       30 %    100 %    59
+1/60 s x 2, 0.02, contact tc 0.04     0 %       34 %    100 %    58
+1/60 s x 2, 0.02, implicit            0 %       0 %     16 %     150
+1/60 s x 2, armature 0.05             0 %       6 %     100 %    62
+1/60 s x 2, armature 0.1              0 %       0 %     100 %    63
+1/60 s x 2, armature 0.15 (default)   0 %       0 %     100 %    68
+1/90 s x 3, armature 0.02             0 %       0 %     100 %    86
+====================================  ========  ======  =======  ==============
 
-At 1/60 s the first divergences are on hips, knees, shoulders and the torso, not on the light
-distal bodies, and a longer contact time constant does not help; the full ``implicit``
-integrator (velocity-dependent forces implicit) removes them but costs more than 1/120 s x 4.
-A single hinge under this PD is stable at 1/60 s (spectral radius 0.83 with the implicit
-damping, computed per dof from the effective inertia), so the instability is the coupled
-multi-body dynamics at large target jumps. Residual actions (cpu preset: at most 0.5 rad from
-the reference) stay inside the stable range at 1/60 s; absolute actions (pi * a) do not.
+With 128 envs x 5 s at U(+-1): armature 0.1 diverges on 4 % of envs from crawl's first frame
+(0.07: 23 %), 0.15 and 0.2 on none from walk's or crawl's; hence the default 0.15 (1.78x
+cheaper than 1/120 s x 4). At 1/60 s with the MJCF's 0.02 the first divergences are on hips,
+knees, shoulders and the torso, and a longer contact time constant does not help; the full
+``implicit`` integrator removes them but costs more than 1/120 s x 4. A single hinge under this
+PD is stable at 1/60 s (spectral radius 0.83 with the implicit damping), so the instability is
+the coupled multi-body dynamics of large target jumps under the explicit position gain; rotor
+inertia slows the fastest coupled modes below what the step resolves. PD-holding the T-pose at
+1/60 s sinks below 0.9 m in 2 s with 0.02 and stands with 0.15 (tests/test_humanoid.py). A
+setting outside the stable ones measured here is warned about when a simulator is built
+(``polymimic.sim.base.stability_warning``).
 """
 
 from __future__ import annotations
