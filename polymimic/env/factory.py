@@ -23,6 +23,17 @@ def env_device(env_cfg: TrackingEnvConfig) -> torch.device:
     return torch.device(resolve_device(env_cfg.device))
 
 
+def make_library(
+    env_cfg: TrackingEnvConfig, clips: Sequence[str | Clip] | MotionLibrary
+) -> MotionLibrary:
+    """The MotionLibrary of ``clips`` (dataset names, clip file paths or Clips) on the device of
+    envs of these settings (the simulator's); a MotionLibrary passed in is returned as it is."""
+    if isinstance(clips, MotionLibrary):
+        return clips
+    loaded = [c if isinstance(c, Clip) else load_clip(resolve_clip(str(c))) for c in clips]
+    return MotionLibrary(loaded, device=env_device(env_cfg))
+
+
 def make_env(
     env_cfg: TrackingEnvConfig,
     clips: Sequence[str | Clip] | MotionLibrary,
@@ -38,14 +49,9 @@ def make_env(
     env_cfg = copy.deepcopy(env_cfg)
     if seed is not None:
         env_cfg.seed = int(seed)
-    device = "cpu"
-    if env_cfg.backend == "warp":  # the library's tensors on the simulator's device
-        device = env_cfg.device = str(env_device(env_cfg))
-    if isinstance(clips, MotionLibrary):
-        library = clips
-    else:
-        loaded = [c if isinstance(c, Clip) else load_clip(resolve_clip(str(c))) for c in clips]
-        library = MotionLibrary(loaded, device=device)
+    if env_cfg.backend == "warp":
+        env_cfg.device = str(env_device(env_cfg))
+    library = make_library(env_cfg, clips)
     return TrackingEnv(
         library, num_envs=num_envs, config=env_cfg, eval_mode=eval_mode, eval_clip_ids=eval_clip_ids
     )

@@ -99,11 +99,13 @@ def trial_clip_ids(num_clips: int, trials: int) -> Tensor:
     return torch.arange(num_clips).repeat_interleave(trials)
 
 
-def set_up_trials(env, cfg: PerturbedEvalConfig) -> None:
-    """Give every env of the eval-mode ``env`` its trial's start and perturbation: the j-th env
-    of a clip is trial j of it."""
-    dt, ids = env.dt, env.eval_clip_ids.cpu()
-    full = eval_steps(env.library.durations.cpu(), dt)  # (C,) steps from the first frame
+def trial_starts(
+    clip_ids: Tensor, durations: Tensor, dt: float, cfg: PerturbedEvalConfig
+) -> tuple[Tensor, P.Perturbation]:
+    """(N,) start step and the perturbation rows of the envs tracking clips ``clip_ids`` (of a
+    library whose clips last ``durations`` s) in a perturbed evaluation: the j-th env of a clip
+    is trial j of it."""
+    ids, full = clip_ids.cpu(), eval_steps(durations.cpu(), dt)  # (C,) steps from the first frame
     trial = torch.zeros_like(ids)
     for c in ids.unique().tolist():
         rows = (ids == c).nonzero().flatten()
@@ -120,7 +122,65 @@ def set_up_trials(env, cfg: PerturbedEvalConfig) -> None:
     frac = torch.tensor(where, dtype=torch.float64)[trial]
     steps = full[ids]
     start = torch.minimum(torch.floor(frac * steps).long(), steps - 1)
-    env.set_trials(start, P.Perturbation.cat(parts).rows(trial))
+    return start, P.Perturbation.cat(parts).rows(trial)
+
+
+def set_up_trials(env, cfg: PerturbedEvalConfig) -> None:
+    """Give every env of the eval-mode ``env`` its trial's start and perturbation
+    (:func:`trial_starts`)."""
+    env.set_trials(*trial_starts(env.eval_clip_ids, env.library.durations, env.dt, cfg))
+
+
+@dataclass
+class TrialPlan:
+    """What each env of an evaluation runs: env i tracks clip ``clip_ids[i]`` from control step
+    ``start_steps[i]`` with row i of ``perturbation`` (None: none) and counts ``steps[i]``."""
+
+    clip_ids: Tensor  # (N,) long
+    start_steps: Tensor  # (N,) long
+    steps: Tensor  # (N,) long
+    perturbation: P.Perturbation | None = None
+
+    @classmethod
+    def nominal(cls, durations: Tensor, dt: float) -> TrialPlan:
+        """One env per clip (of a library whose clips last ``durations`` s), from its start."""
+        ids = torch.arange(len(durations))
+        return cls(ids, torch.zeros_like(ids), eval_steps(durations.cpu(), dt))
+
+    @classmethod
+    def perturbed(cls, durations: Tensor, dt: float, cfg: PerturbedEvalConfig) -> TrialPlan:
+        """``cfg.trials`` perturbed trials of every clip (:func:`trial_starts`), clip-major."""
+        ids = trial_clip_ids(len(durations), cfg.trials)
+        start, perturbation = trial_starts(ids, durations, dt, cfg)
+        return cls(ids, start, eval_steps(durations.cpu(), dt)[ids] - start, perturbation)
+
+
+# What a group of envs costs per control step beyond its envs' physics (env.step's fixed tensor
+# and Python work, ~1 ms), in env-steps (~0.1-0.3 ms each on the cpu backend; measured with
+# benchmarks/eval_throughput.py). It only decides the grouping, never a result.
+GROUP_OVERHEAD_ENVS = 8.0
+
+
+def length_groups(steps: Tensor, overhead: float = GROUP_OVERHEAD_ENVS) -> list[Tensor]:
+    """The envs of an evaluation (env i counts ``steps[i]`` control steps) in groups that each
+    step only to their own longest count: sorted by steps (ties by index), cut into the runs
+    that minimise the sum over groups of longest count x (envs + ``overhead``). Each group's
+    indices ascending, groups by ascending steps; a function of ``steps`` alone."""
+    order = torch.sort(steps.cpu().long(), stable=True).indices
+    s = steps.cpu().long()[order].numpy()
+    ends = np.flatnonzero(np.append(s[1:] != s[:-1], True)) + 1  # cuts only between counts
+    cuts = np.concatenate([[0], ends])
+    cost = np.zeros(len(cuts))  # cost[b]: the best grouping of the envs before cuts[b]
+    prev = np.zeros(len(cuts), dtype=np.int64)
+    for b in range(1, len(cuts)):
+        options = cost[:b] + s[cuts[b] - 1] * (cuts[b] - cuts[:b] + overhead)
+        prev[b] = int(np.argmin(options))
+        cost[b] = options[prev[b]]
+    groups, b = [], len(cuts) - 1
+    while b > 0:
+        groups.append(torch.sort(order[cuts[prev[b]] : cuts[b]]).values)
+        b = int(prev[b])
+    return groups[::-1]
 
 
 @dataclass
@@ -177,38 +237,87 @@ def _frame(env, step: int, gt_err: Tensor, in_episode: Tensor, diverged: Tensor)
     )
 
 
-@torch.inference_mode()
 def run_trials(actor, env, steps: Tensor | None = None, recorder: Recorder | None = None) -> Trials:
     """Run ``actor`` (``act(obs) -> mean, std``) on every env of the eval-mode ``env`` from its
     reset; env i counts ``steps[i]`` control steps (default :func:`clip_steps`)."""
-    if not env.eval_mode:
-        raise ValueError("run_trials needs an eval-mode env")
-    actor = _on_device(actor, env.device)
-    steps = clip_steps(env) if steps is None else torch.as_tensor(steps).to(env.device).long()
-    n = env.num_envs
-    obs = env.reset()
+    steps = clip_steps(env) if steps is None else steps
+    return run_groups(actor, [env], [torch.arange(env.num_envs)], steps, recorder)
+
+
+def run_plan(
+    actor, build_env: Callable, plan: TrialPlan, grouped: bool = True,
+    overhead: float = GROUP_OVERHEAD_ENVS,
+) -> Trials:  # fmt: skip
+    """Run ``plan`` with ``actor``; ``build_env(clip_ids)``: an eval-mode env of
+    ``len(clip_ids)`` envs tracking those clips. ``grouped``: one env per group of
+    :func:`length_groups`, else one env of every row; the results are the same, bitwise."""
+    n = len(plan.clip_ids)
+    groups = length_groups(plan.steps, overhead) if grouped else [torch.arange(n)]
+    envs = []
+    for rows in groups:
+        env = build_env(plan.clip_ids[rows])
+        perturbation = None if plan.perturbation is None else plan.perturbation.rows(rows)
+        env.set_trials(plan.start_steps[rows], perturbation)
+        envs.append(env)
+    return run_groups(actor, envs, groups, plan.steps)
+
+
+@torch.inference_mode()
+def run_groups(
+    actor, envs: Sequence, rows: Sequence[Tensor], steps, recorder: Recorder | None = None
+) -> Trials:
+    """The one evaluation loop: the eval-mode ``envs[g]`` runs the evaluation's envs
+    ``rows[g]`` (together a partition of its N envs) from their reset, env i counts ``steps[i]``
+    control steps, and each group stops at its own longest count.
+
+    The actor sees all N observations in one batch at every step, in the evaluation's order
+    (rows of stopped groups hold their last observation): a float32 matmul's rounding depends
+    on the batch's row count (MKL picks its kernel by shape; the walk expert scores 0.0542 in a
+    batch of 1, 0.0528 in one of 2), not on the other rows' values, and the physics of an env
+    does not depend on its batch. So a row's results are bitwise those of one env of N rows.
+    """
+    if not all(env.eval_mode for env in envs):
+        raise ValueError("run_trials needs eval-mode envs")
+    if recorder is not None and len(envs) != 1:
+        raise ValueError("a recorder watches one env")
+    device = envs[0].device
+    actor = _on_device(actor, device)
+    rows = [torch.as_tensor(r, device=device).long() for r in rows]
+    steps = torch.as_tensor(steps).to(device).long()
+    n = len(steps)
+    clip_ids = torch.zeros(n, dtype=torch.long, device=device)
+    obs = None
+    for env, r in zip(envs, rows, strict=True):
+        first = env.reset()
+        obs = first.new_zeros(n, first.shape[1]) if obs is None else obs
+        obs[r], clip_ids[r] = first, env.eval_clip_ids
     if recorder is not None:
-        none = torch.zeros(n, dtype=torch.bool, device=env.device)
-        recorder(_frame(env, 0, env.gt_err(), ~none, none))
-    err_sum = torch.zeros(n, dtype=torch.float64, device=env.device)
-    err_max = torch.zeros(n, dtype=torch.float64, device=env.device)
-    first_failure = torch.full((n,), -1, dtype=torch.long, device=env.device)
-    for step in range(int(steps.max())):
+        none = torch.zeros(n, dtype=torch.bool, device=device)
+        recorder(_frame(envs[0], 0, envs[0].gt_err(), ~none, none))
+    ends = [int(steps[r].max()) for r in rows]
+    err_sum = torch.zeros(n, dtype=torch.float64, device=device)
+    err_max = torch.zeros(n, dtype=torch.float64, device=device)
+    first_failure = torch.full((n,), -1, dtype=torch.long, device=device)
+    for step in range(max(ends)):
         mean, _ = actor.act(obs)
-        obs, _, terminated, truncated, info = env.step(mean)
-        gt = info["gt_err"].double()
-        if recorder is not None:
-            recorder(_frame(env, step + 1, gt, ~(terminated | truncated), info["diverged"]))
+        gt = torch.zeros(n, dtype=torch.float64, device=device)
+        for env, r, end in zip(envs, rows, ends, strict=True):
+            if step >= end:
+                continue
+            obs[r], _, terminated, truncated, info = env.step(mean[r])
+            gt[r] = info["gt_err"].double()
+            if recorder is not None:
+                recorder(_frame(env, step + 1, gt, ~(terminated | truncated), info["diverged"]))
         gt = torch.where(torch.isnan(gt), torch.inf, gt)  # a diverged simulation is a failure
         active = step < steps
         err_sum += torch.where(active, gt, 0.0)
         err_max = torch.where(active, torch.maximum(err_max, gt), err_max)
         fails_now = active & (gt > FAIL_THRESHOLD) & (first_failure < 0)
         first_failure = torch.where(fails_now, step + 1, first_failure)
-    failure_s = torch.where(first_failure > 0, first_failure.double() * env.dt, math.nan)
+    failure_s = torch.where(first_failure > 0, first_failure.double() * envs[0].dt, math.nan)
     # the results on the host: one transfer
     return Trials(
-        env.eval_clip_ids.cpu(),
+        clip_ids.cpu(),
         steps.cpu(),
         (err_sum / steps.clamp_min(1)).cpu(),
         err_max.cpu(),

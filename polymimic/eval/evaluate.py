@@ -15,19 +15,18 @@ from __future__ import annotations
 
 import csv
 import json
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from pathlib import Path
 
 from polymimic.configs import to_dict
-from polymimic.env.factory import make_env
+from polymimic.env.factory import make_env, make_library
 from polymimic.env.tracking import TrackingEnvConfig
 from polymimic.eval.core import (
     PerturbedEvalConfig,
-    run_trials,
-    set_up_trials,
+    TrialPlan,
+    run_plan,
     summarize,
     summarize_trials,
-    trial_clip_ids,
 )
 from polymimic.policy.loader import load_policy
 from polymimic.utils import atomic_write
@@ -41,16 +40,28 @@ ROBUST_KEYS = (
 )
 
 
-def _evaluate(actor, build_env: Callable, clips: list[str], perturbed) -> dict:
-    """The nominal evaluation of ``actor`` on ``clips`` and, with ``perturbed`` (a
-    PerturbedEvalConfig), the perturbed one. ``build_env(num_envs, eval_clip_ids)``: an
-    eval-mode env on ``clips``."""
-    results = summarize(run_trials(actor, build_env(len(clips), None)), clips)
+def _evaluate(
+    actor, env_cfg: TrackingEnvConfig, clips: list[str], perturbed, grouped: bool = True
+) -> dict:
+    """The nominal evaluation of ``actor`` on ``clips`` in envs of settings ``env_cfg`` and,
+    with ``perturbed`` (a PerturbedEvalConfig), the perturbed one. ``grouped``: envs grouped by
+    their step counts (:func:`~polymimic.eval.core.run_plan`; the same results, fewer steps)."""
+    library = make_library(env_cfg, clips)
+    durations, dt = library.durations, env_cfg.sim.control_dt
+    # spawn offsets (a grid by env index, jitter from the env's generator) differ between one
+    # env and groups of it, and so would the results: those settings run ungrouped
+    grouped = grouped and env_cfg.spawn_spacing == 0 and env_cfg.spawn_jitter == 0
+
+    def run(plan: TrialPlan):
+        def build(ids):
+            return make_env(env_cfg, library, len(ids), eval_mode=True, eval_clip_ids=ids)
+
+        return run_plan(actor, build, plan, grouped)
+
+    results = summarize(run(TrialPlan.nominal(durations, dt)), clips)
     if perturbed is None:
         return results
-    env = build_env(len(clips) * perturbed.trials, trial_clip_ids(len(clips), perturbed.trials))
-    set_up_trials(env, perturbed)
-    robust = summarize_trials(run_trials(actor, env), clips)
+    robust = summarize_trials(run(TrialPlan.perturbed(durations, dt, perturbed)), clips)
     for name, c in robust.pop("clips").items():
         results["clips"][name].update(c)
     return {**results, **robust, "perturbed_eval": to_dict(perturbed)}
@@ -62,26 +73,22 @@ def evaluate_actor(
     """Evaluate an actor (``act(obs) -> mean, std``) on clips with the env settings
     ``env_cfg`` (the trainers' periodic evaluation); ``trials`` > 0 adds the perturbed
     evaluation with that many trials per clip and the evaluator's default perturbations."""
-    clips = list(clips)
-
-    def build(n, ids):
-        return make_env(env_cfg, clips, num_envs=n, eval_mode=True, eval_clip_ids=ids)
-
-    return _evaluate(actor, build, clips, PerturbedEvalConfig(trials=trials) if trials else None)
+    perturbed = PerturbedEvalConfig(trials=trials) if trials else None
+    return _evaluate(actor, env_cfg, list(clips), perturbed)
 
 
 def evaluate_policy(
-    policy, clips: Sequence[str] | None = None, perturbed: PerturbedEvalConfig | None = None
+    policy,
+    clips: Sequence[str] | None = None,
+    perturbed: PerturbedEvalConfig | None = None,
+    grouped: bool = True,
 ) -> dict:
     """Evaluate a :class:`polymimic.policy.loader.Policy` on clips (default: its own) with the
     env settings it was trained with, on its backend; ``perturbed``: also the perturbed
-    evaluation."""
+    evaluation; ``grouped``: False runs every evaluation as one batch (the same results, more
+    steps; for benchmarks)."""
     clips = list(clips or policy.clips)
-
-    def build(n, ids):
-        return policy.make_env(clips, num_envs=n, eval_clip_ids=ids)
-
-    return _evaluate(policy.actor, build, clips, perturbed)
+    return _evaluate(policy.actor, policy.env_config(), clips, perturbed, grouped)
 
 
 def evaluate_checkpoint(
