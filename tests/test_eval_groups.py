@@ -23,7 +23,7 @@ def _cost(steps, groups, overhead):
 def test_length_groups_are_the_cheapest_runs_of_sorted_counts():
     steps = torch.tensor([40, 10, 40, 10, 40])
     assert [g.tolist() for g in length_groups(steps, overhead=0)] == [[1, 3], [0, 2, 4]]
-    # a group's fixed cost (30 x 10 steps) outweighs the 2 x 30 steps it would save
+    # a second group's fixed cost (10 x its 10 steps) outweighs the 2 x 30 env-steps it saves
     assert [g.tolist() for g in length_groups(steps, overhead=10)] == [[0, 1, 2, 3, 4]]
     rng = np.random.default_rng(0)
     for _ in range(200):  # against every cut of the sorted counts

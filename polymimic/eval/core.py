@@ -10,6 +10,11 @@ simulation counts as infinite error).
 Several envs may track one clip: trials are batched, and :func:`summarize` reduces them per
 clip. An optional recorder sees every step's state (for videos and the viewer).
 
+Clips of very different lengths: an evaluation (a :class:`TrialPlan`) runs in groups of envs of
+similar step counts (:func:`length_groups`), one eval-mode env each, and a group stops stepping
+at its own longest count (:func:`run_plan`); the actor still sees every env in one batch, so the
+results are bitwise those of one env of all rows (:func:`run_groups` says why that matters).
+
 The perturbed evaluation (:class:`PerturbedEvalConfig`, ``polymimic eval --trials N``) runs each
 clip N times in one batch: trial k of every clip is perturbed from its own seed (the run's seed
 and k), so a trial's perturbation depends neither on the other clips nor on N. Even trials start
@@ -155,10 +160,11 @@ class TrialPlan:
         return cls(ids, start, eval_steps(durations.cpu(), dt)[ids] - start, perturbation)
 
 
-# What a group of envs costs per control step beyond its envs' physics (env.step's fixed tensor
-# and Python work, ~1 ms), in env-steps (~0.1-0.3 ms each on the cpu backend; measured with
-# benchmarks/eval_throughput.py). It only decides the grouping, never a result.
-GROUP_OVERHEAD_ENVS = 8.0
+# What a group of envs costs per control step beyond its envs' physics, in env-steps: env.step's
+# fixed tensor and Python work against its cost per env (cpu backend, one thread, 2026-12-15:
+# 1.0 ms fixed, 0.4 ms per env at 1/60 s x 2; 2.2 and 0.6 ms at 1/120 s x 4). It only decides
+# the grouping, never a result.
+GROUP_OVERHEAD_ENVS = 4.0
 
 
 def length_groups(steps: Tensor, overhead: float = GROUP_OVERHEAD_ENVS) -> list[Tensor]:

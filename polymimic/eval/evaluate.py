@@ -48,9 +48,12 @@ def _evaluate(
     their step counts (:func:`~polymimic.eval.core.run_plan`; the same results, fewer steps)."""
     library = make_library(env_cfg, clips)
     durations, dt = library.durations, env_cfg.sim.control_dt
-    # spawn offsets (a grid by env index, jitter from the env's generator) differ between one
-    # env and groups of it, and so would the results: those settings run ungrouped
-    grouped = grouped and env_cfg.spawn_spacing == 0 and env_cfg.spawn_jitter == 0
+    # Grouping pays on the cpu backend, whose step costs about its envs' physics; a warp sim
+    # costs 0.2-2 s to build (sim/warp.py) and a GPU's step grows little with the batch, so
+    # warp runs one batch. Spawn offsets (a grid by env index, jitter from the env's generator)
+    # would differ between one env and groups of it, and so would the results: one batch too.
+    offsets = env_cfg.spawn_spacing > 0 or env_cfg.spawn_jitter > 0
+    grouped = grouped and env_cfg.backend == "cpu" and not offsets
 
     def run(plan: TrialPlan):
         def build(ids):
