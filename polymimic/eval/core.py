@@ -278,9 +278,10 @@ def run_groups(
 
     The actor sees all N observations in one batch at every step, in the evaluation's order
     (rows of stopped groups hold their last observation): a float32 matmul's rounding depends
-    on the batch's row count (MKL picks its kernel by shape; the walk expert scores 0.0542 in a
-    batch of 1, 0.0528 in one of 2), not on the other rows' values, and the physics of an env
-    does not depend on its batch. So a row's results are bitwise those of one env of N rows.
+    on the batch's row count (the BLAS picks kernels by shape, and for ~16-128 rows by thread
+    count too; the walk expert scores 0.0542 in a batch of 1, 0.0528 in one of 2), not on the
+    other rows' values, and the physics of an env does not depend on its batch. So a row's
+    results are bitwise those of one env of N rows (on the same number of torch threads).
     """
     if not all(env.eval_mode for env in envs):
         raise ValueError("run_trials needs eval-mode envs")
