@@ -231,7 +231,7 @@ class TrackingEnv:
 
     def reset(self, seed: int | None = None) -> Tensor:
         """Reset every env (RSI, or clip starts in eval mode); returns observations (N, D)."""
-        with _torch_threads(self.config.torch_threads):
+        with torch_threads(self.config.torch_threads):
             if seed is not None:
                 self.generator.manual_seed(int(seed))
             self.obs = torch.zeros(self.num_envs, self.obs_dim, device=self.device)
@@ -252,7 +252,7 @@ class TrackingEnv:
         observation before any reset (rows of diverged envs zeroed); ``clip_ids``, ``times``,
         ``episode_step`` (N,) of the step just taken (before resets); ``divergence_count`` int.
         """
-        with _torch_threads(self.config.torch_threads):
+        with torch_threads(self.config.torch_threads):
             return self._step(actions)
 
     def _step(self, actions):
@@ -489,7 +489,8 @@ class TrackingEnv:
 
 
 @contextmanager
-def _torch_threads(n: int):
+def torch_threads(n: int):
+    """Run the block with ``n`` torch threads (0: as they are)."""
     old = torch.get_num_threads()
     if n <= 0 or n == old:
         yield

@@ -38,6 +38,7 @@ import torch
 from polymimic.configs import Config, param
 from polymimic.env import perturb as P
 from polymimic.env.metrics import FAIL_THRESHOLD
+from polymimic.env.tracking import torch_threads
 
 Tensor = torch.Tensor
 
@@ -306,7 +307,10 @@ def run_groups(
     err_max = torch.zeros(n, dtype=torch.float64, device=device)
     first_failure = torch.full((n,), -1, dtype=torch.long, device=device)
     for step in range(max(ends)):
-        mean, _ = actor.act(obs)
+        # one thread: a float32 matmul's rounding depends on the thread count for some batch
+        # sizes, and evaluation figures must not depend on the machine
+        with torch_threads(1):
+            mean, _ = actor.act(obs)
         gt = torch.zeros(n, dtype=torch.float64, device=device)
         for env, r, end in zip(envs, rows, ends, strict=True):
             if step >= end:
