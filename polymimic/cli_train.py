@@ -340,7 +340,7 @@ def add_commands(sub) -> None:
     td.set_defaults(func=_cmd_train_distill)
 
     pl = sub.add_parser("pipeline", help="stages 1-3 and the baseline, then Table 1")
-    pl.add_argument("--preset", default="cpu", help="cpu | paper | smoke")
+    pl.add_argument("--preset", default="robust", help="robust (default) | cpu | paper | smoke")
     pl.add_argument("--seeds", type=int, default=1)
     pl.add_argument("--dagger-ratios", help="comma-separated, e.g. 0,0.25,0.5,0.75,1")
     pl.add_argument("--out", default="results", help="Table 1's folder (default: ./results)")

@@ -1,11 +1,19 @@
 #!/bin/bash
-# release.sh clip: copy a finished stage-1 run into polymimic/models/experts/ and evaluate the copy
+# release_expert.sh CLIP [RUN]: copy a finished stage-1 run (default runs/robust_experts/CLIP)
+# into polymimic/models/experts/ and evaluate the copy:
+#   CLIP/eval.json         nominal + 4 perturbed trials (seed 0): what tests/test_committed_models.py
+#                          reproduces
+#   CLIP/eval_robust.json  32 perturbed trials with another seed (1) than the trainers' periodic
+#                          evaluation (0), which picked the best checkpoint: the reported figure
+set -euo pipefail
 cd "$(dirname "$0")/.."
-clip=$1; run=runs/expert_$clip
-mkdir -p polymimic/models/experts/$clip
-python -c "from polymimic.policy.checkpoint import slim_checkpoint as s; s('$run/checkpoints/best.pt','polymimic/models/experts/$clip.pt')"
+clip=$1; run=${2:-runs/robust_experts/$clip}
+dst=polymimic/models/experts
+mkdir -p $dst/$clip
+python -c "from polymimic.policy.checkpoint import slim_checkpoint as s; s('$run/checkpoints/best.pt','$dst/$clip.pt')"
 # the release digests cover every shipped .pt (the loader refuses a shipped file that differs)
 (cd polymimic/models && find . -name '*.pt' | sort | xargs sha256sum > SHA256SUMS)
-cp $run/metrics.csv $run/config.json $run/summary.json $run/eval_best.json polymimic/models/experts/$clip/
-tr '\r' '\n' < runs/expert_$clip.log | grep -v '^\s*$' | awk 'NR%20==0 || /stop_reason|error/' > polymimic/models/experts/$clip/train_log.txt
-python -m polymimic.cli eval --checkpoint polymimic/models/experts/$clip.pt --out polymimic/models/experts/$clip/eval
+rm -f $dst/$clip/train_log.txt
+for f in metrics.csv config.json summary.json eval_best.json; do cp $run/$f $dst/$clip/; done
+python -m polymimic.cli eval --checkpoint $dst/$clip.pt --trials 4 --out $dst/$clip/eval
+python -m polymimic.cli eval --checkpoint $dst/$clip.pt --trials 32 --trial-seed 1 --out $dst/$clip/eval_robust

@@ -7,6 +7,7 @@ from pathlib import Path
 import pytest
 
 from polymimic.dataset import SHIPPED_EXPERTS, demo_policy
+from polymimic.eval.core import PerturbedEvalConfig
 from polymimic.eval.evaluate import evaluate_checkpoint
 
 MODELS = SHIPPED_EXPERTS
@@ -15,17 +16,36 @@ EXPERTS = sorted(p for p in MODELS.glob("*.pt") if (MODELS / p.stem / "eval.json
 
 @pytest.mark.parametrize("path", EXPERTS, ids=[p.stem for p in EXPERTS])
 def test_committed_expert_reproduces_its_results(path):
+    """Nominal and, where recorded, the perturbed trials of the same seed, to 1e-6."""
     saved = json.loads((MODELS / path.stem / "eval.json").read_text())
-    fresh = evaluate_checkpoint(path)
+    perturbed = None
+    if "perturbed_eval" in saved:
+        p = saved["perturbed_eval"]
+        perturbed = PerturbedEvalConfig(trials=p["trials"], seed=p["seed"], pushes=p["pushes"])
+    fresh = evaluate_checkpoint(path, perturbed=perturbed)
     assert fresh["success"] == saved["success"]
     for clip, c in saved["clips"].items():
-        assert fresh["clips"][clip]["gt_err"] == pytest.approx(c["gt_err"], abs=1e-6)
-        assert fresh["clips"][clip]["gt_err_max"] == pytest.approx(c["gt_err_max"], abs=1e-6)
+        f = fresh["clips"][clip]
+        assert f["gt_err"] == pytest.approx(c["gt_err"], abs=1e-6)
+        assert f["gt_err_max"] == pytest.approx(c["gt_err_max"], abs=1e-6)
+        if perturbed is not None:
+            assert f["robust_success"] == c["robust_success"]
+            assert f["robust_gt_err"] == pytest.approx(c["robust_gt_err"], abs=1e-6)
 
 
-def test_walk_expert_meets_the_goal():
+def test_experts_meet_the_goals():
+    """Each expert: nominal success with gt_err <= 0.06 m (walk, the paper's example) and
+    robust success >= 0.98 over 32 trials of a seed its training never evaluated."""
+    for path in EXPERTS:
+        saved = json.loads((MODELS / path.stem / "eval.json").read_text())
+        assert saved["success"] == 1.0, path.stem
+        robust = MODELS / path.stem / "eval_robust.json"
+        if robust.is_file():
+            r = json.loads(robust.read_text())
+            assert r["perturbed_eval"]["trials"] >= 32 and r["perturbed_eval"]["seed"] != 0
+            assert r["robust_success"] >= 0.98, (path.stem, r["robust_success"])
     saved = json.loads((MODELS / "walk" / "eval.json").read_text())
-    assert saved["success"] == 1.0 and saved["clips"]["walk"]["gt_err"] <= 0.06
+    assert saved["clips"]["walk"]["gt_err"] <= 0.06
 
 
 ROOT = Path(__file__).resolve().parent.parent  # the table's paths are relative to it

@@ -127,7 +127,7 @@ PIPELINE_PRESETS: dict[str, PipelinePreset] = {
                 "lr_final_frac": 0.1,
                 "action_noise": 0.1,
             },
-        ),  # fmt: skip
+        ),
         finetune=merge(
             TRAIN_PRESETS["cpu"],
             {
@@ -136,9 +136,9 @@ PIPELINE_PRESETS: dict[str, PipelinePreset] = {
                 "stop_on_success": False,
                 "max_minutes": 18.0,
                 "freeze_actor_normalizer": True,
-                "ppo": {"critic_warmup_iterations": 50, "actor_lr": 2e-5},
+                "ppo": {"critic_warmup_iterations": 50, "actor_lr": 2e-5, "anchor_kl_coef": 1.0},
             },
-        ),  # fmt: skip
+        ),
         scratch=merge(
             TRAIN_PRESETS["cpu"],
             {**_ROBUST, "max_minutes": 0, "max_samples": 11_000_000, "stop_on_success": False},
@@ -356,7 +356,7 @@ def _run_jobs(jobs: list[Job], workers: int, show_progress: bool, threads: int =
 
 
 def run_pipeline(
-    preset: str = "cpu",
+    preset: str = "robust",
     out_dir: str | Path = "results",
     runs_dir: str | Path = "runs/pipeline",
     experts_dir: str | Path = SHIPPED_EXPERTS,
