@@ -190,6 +190,7 @@ def _eval_row(results: dict) -> dict:
     }
     if "robust_success" in results:
         row["robust_success"] = results["robust_success"]
+        row["clips_robust"] = {k: v["robust_success"] for k, v in results["clips"].items()}
     return row
 
 
@@ -315,14 +316,19 @@ def plan_jobs(
     return jobs
 
 
-def _run_jobs(jobs: list[Job], workers: int, show_progress: bool, threads: int = 0) -> None:
+def _run_jobs(
+    jobs: list[Job], workers: int, show_progress: bool, threads: int = 0, on_done=None
+) -> None:
     """Run jobs in dependency order, ``workers`` at a time in separate processes (each with
     ``threads`` threads, default cpu_count // workers) or, with one worker, here with progress
-    bars (``threads`` 0: torch's and MuJoCo's defaults)."""
+    bars (``threads`` 0: torch's and MuJoCo's defaults). ``on_done(job)`` runs here after each
+    job has finished (Table 1's rows land as their trainings do)."""
+    on_done = on_done or (lambda job: None)
     if workers <= 1:
         for job in jobs:
             print(f"[pipeline] {job.name}: {job.run}", flush=True)
             run_job(job, threads, show_progress=show_progress)
+            on_done(job)
         return
 
     threads = threads or max(1, (os.cpu_count() or 1) // workers)
@@ -346,6 +352,7 @@ def _run_jobs(jobs: list[Job], workers: int, show_progress: bool, threads: int =
                 job = running.pop(fut)
                 summary = fut.result()  # a failed job stops the pipeline with its error
                 finished.add(job.name)
+                on_done(job)
                 best = summary.get("best") or {}
                 print(
                     f"[pipeline {time.perf_counter() - t0:6.0f} s] done {job.name}: "
@@ -401,67 +408,75 @@ def run_pipeline(
             path = run / "checkpoints" / "best.pt"
         expert_paths[clip] = path
         results = evaluate_checkpoint(path, clips=[clip], perturbed=perturbed)
-        row = {**_eval_row(results), "samples": results["samples"]}
+        row = {**_eval_row(results), "samples": results["samples"], "seed": 0}
         row["best_iteration"] = results["iteration"]
         rows.setdefault(f"Stage 1: Expert {clip}", []).append(row)
 
-    # Stages 2 and 3 and the baseline
+    # Stages 2 and 3 and the baseline; each row lands in Table 1 as soon as its training ends
     planned = plan_jobs(pp, expert_paths, runs_dir, dagger_ratios, seeds)
-    _run_jobs(planned, jobs, show_progress, threads)
-    by_name = {j.name: j for j in planned}
+    outputs = {}  # job name -> (row name, release slug, plot, curve label)
+    for seed in range(seeds):
+        tag = f"seed{seed}"
+        for ratio in dagger_ratios:
+            name, slug = variant_name(ratio), variant_slug(ratio)
+            outputs[f"distill_r{ratio:g} {tag}"] = (
+                f"Stage 2: {name}",
+                f"stage2_{slug}_{tag}",
+                "stage2",
+                f"{name} ({tag})",
+            )
+            outputs[f"finetune_r{ratio:g} {tag}"] = (
+                f"Stage 3: {name} + PPO", f"stage3_{slug}_ppo_{tag}", "stage3",
+                f"{name} + PPO ({tag})",
+            )  # fmt: skip
+        outputs[f"scratch {tag}"] = (
+            "Baseline: Direct PPO w/o BC", f"baseline_direct_ppo_{tag}", "stage3",
+            f"Direct PPO ({tag})",
+        )  # fmt: skip
+    row_order = [f"Stage 1: Expert {c}" for c in pp.clips]
+    row_order += list(dict.fromkeys(o[0] for o in outputs.values()))
+    finished: list[Job] = []
 
-    def add_row(row_name: str, job_name: str, slug: str, curve: str, label: str) -> None:
-        run = by_name[job_name].run
-        ckpt = release_run(run, out_dir, slug)  # the table is evaluated from the release copy
+    def info_now() -> dict:
+        return {
+            "preset": preset,
+            "clips": list(pp.clips),
+            "seeds": seeds,
+            "dagger_ratios": list(dagger_ratios),
+            "jobs": jobs,
+            "eval_trials": pp.eval_trials,
+            "wall_s": round(time.perf_counter() - t_start, 1),
+            "train_wall_s": round(
+                sum(json.loads((j.run / "summary.json").read_text())["wall_s"] for j in finished),
+                1,
+            ),
+            "finished_trainings": len(finished),
+            "planned_trainings": len(planned),
+        }
+
+    def ordered_rows() -> dict[str, list[dict]]:
+        out = {k: sorted(rows[k], key=lambda r: r["seed"]) for k in row_order if k in rows}
+        return out
+
+    def add_row(job: Job) -> None:
+        row_name, slug, curve, label = outputs[job.name]
+        ckpt = release_run(job.run, out_dir, slug)  # the table is evaluated from the release copy
         row = _eval_row(evaluate_checkpoint(ckpt, perturbed=perturbed))
-        summary = json.loads((run / "summary.json").read_text())
+        summary = json.loads((job.run / "summary.json").read_text())
         row.update(
+            seed=job.cfg.seed,
             samples=summary.get("samples"),
             train_wall_s=summary.get("wall_s"),
             best_iteration=(summary.get("best") or {}).get("iteration"),
         )
         rows.setdefault(row_name, []).append(row)
         curves.setdefault(curve, {})[label] = out_dir / "runs" / slug
+        finished.append(job)
+        write_table(ordered_rows(), out_dir, info_now())
 
-    for seed in range(seeds):
-        tag = f"seed{seed}"
-        for ratio in dagger_ratios:
-            add_row(
-                f"Stage 2: {variant_name(ratio)}",
-                f"distill_r{ratio:g} {tag}",
-                f"stage2_{variant_slug(ratio)}_{tag}",
-                "stage2",
-                f"{variant_name(ratio)} ({tag})",
-            )
-        for ratio in dagger_ratios:
-            add_row(
-                f"Stage 3: {variant_name(ratio)} + PPO",
-                f"finetune_r{ratio:g} {tag}",
-                f"stage3_{variant_slug(ratio)}_ppo_{tag}",
-                "stage3",
-                f"{variant_name(ratio)} + PPO ({tag})",
-            )
-        add_row(
-            "Baseline: Direct PPO w/o BC",
-            f"scratch {tag}",
-            f"baseline_direct_ppo_{tag}",
-            "stage3",
-            f"Direct PPO ({tag})",
-        )
-
-    wall = time.perf_counter() - t_start
-    info = {
-        "preset": preset,
-        "clips": list(pp.clips),
-        "seeds": seeds,
-        "dagger_ratios": list(dagger_ratios),
-        "jobs": jobs,
-        "eval_trials": pp.eval_trials,
-        "wall_s": round(wall, 1),
-        "train_wall_s": round(
-            sum(json.loads((j.run / "summary.json").read_text())["wall_s"] for j in planned), 1
-        ),
-    }
+    _run_jobs(planned, jobs, show_progress, threads, on_done=add_row)
+    rows = ordered_rows()
+    info = info_now()
     paths = write_table(rows, out_dir, info)
     paths += write_plots(curves, out_dir)
     return {"rows": rows, "files": [str(p) for p in paths], **info}
@@ -485,7 +500,21 @@ def write_table(rows: dict[str, list[dict]], out_dir: Path, info: dict) -> list[
         f"training {info['train_wall_s'] / 60:.0f} min in all ({info['jobs']} at a time), this "
         f"command {info['wall_s'] / 60:.0f} min. Each cell: success (gt_err m); mean ± std over "
         "seeds. Every number is `polymimic eval` of the checkpoint listed below"
-        + (f" (robust: `--trials {trials}`)." if trials else "."),
+        + (
+            f" (robust: `--trials {trials}`, trial seed 0; a clip cell ends with its robust "
+            "success)."
+            if trials
+            else "."
+        ),
+        *(
+            [
+                "",
+                f"**Partial**: {info['finished_trainings']} of {info['planned_trainings']} "
+                "trainings finished; the pipeline resumes the others when run again.",
+            ]
+            if info.get("finished_trainings", 0) < info.get("planned_trainings", 0)
+            else []
+        ),
         "",
         "| " + " | ".join([*head, *clips]) + " |",
         "|" + "---|" * (len(head) + len(clips)),
@@ -502,11 +531,13 @@ def write_table(rows: dict[str, list[dict]], out_dir: Path, info: dict) -> list[
                 continue
             s = sum(v[0] for v in vals) / len(vals)
             g = sum(v[1] for v in vals) / len(vals)
-            cells.append(f"{s:.2f} ({g:.3f})")
+            rs = [r["clips_robust"][c] for r in runs if c in r.get("clips_robust", {})]
+            cells.append(f"{s:.2f} ({g:.3f})" + (f"; {sum(rs) / len(rs):.2f}" if rs else ""))
         robust = [_mean_std([r["robust_success"] for r in runs])] if trials else []
         md.append("| " + " | ".join([name, succ, gt, *robust, *cells]) + " |")
         for i, r in enumerate(runs):
-            row = {"experiment": name, "seed": i, "success": r["success"], "gt_err": r["gt_err"]}
+            row = {"experiment": name, "seed": r.get("seed", i)}
+            row.update(success=r["success"], gt_err=r["gt_err"])
             if trials:
                 row["robust_success"] = r["robust_success"]
             for key in ("checkpoint", "samples", "train_wall_s", "best_iteration"):
@@ -527,7 +558,8 @@ def write_table(rows: dict[str, list[dict]], out_dir: Path, info: dict) -> list[
         for i, r in enumerate(runs):
             wall = r.get("train_wall_s")
             md.append(
-                f"| {name} | {i} | `{r.get('checkpoint', '')}` | {r.get('samples') or ''} | "
+                f"| {name} | {r.get('seed', i)} | `{r.get('checkpoint', '')}` | "
+                f"{r.get('samples') or ''} | "
                 f"{'' if wall is None else f'{wall / 60:.1f}'} | "
                 f"{r.get('best_iteration') or ''} |"
             )
