@@ -1,19 +1,21 @@
 #!/bin/bash
-# release_expert.sh CLIP [RUN]: copy a finished stage-1 run (default runs/robust_experts/CLIP)
-# into polymimic/models/experts/ and evaluate the copy:
+# release_expert.sh CLIP [RUN [CHECKPOINT [ROBUST_SEED]]]: copy a finished stage-1 run's
+# CHECKPOINT (default best; RUN default runs/robust_experts/CLIP) into polymimic/models/experts/
+# and evaluate the copy:
 #   CLIP/eval.json         nominal + 4 perturbed trials (seed 0): what tests/test_committed_models.py
 #                          reproduces
-#   CLIP/eval_robust.json  32 perturbed trials with another seed (1) than the trainers' periodic
-#                          evaluation (0), which picked the best checkpoint: the reported figure
+#   CLIP/eval_robust.json  32 perturbed trials of ROBUST_SEED (default 1), a seed that did not
+#                          pick the checkpoint (the trainers' periodic evaluation uses 0): the
+#                          reported figure
 set -euo pipefail
 cd "$(dirname "$0")/.."
-clip=$1; run=${2:-runs/robust_experts/$clip}
+clip=$1; run=${2:-runs/robust_experts/$clip}; ckpt=${3:-best}; robust_seed=${4:-1}
 dst=polymimic/models/experts
 mkdir -p $dst/$clip
-python -c "from polymimic.policy.checkpoint import slim_checkpoint as s; s('$run/checkpoints/best.pt','$dst/$clip.pt')"
+python -c "from polymimic.policy.checkpoint import slim_checkpoint as s; s('$run/checkpoints/$ckpt.pt','$dst/$clip.pt')"
 # the release digests cover every shipped .pt (the loader refuses a shipped file that differs)
 (cd polymimic/models && find . -name '*.pt' | sort | xargs sha256sum > SHA256SUMS)
 rm -f $dst/$clip/train_log.txt
 for f in metrics.csv config.json summary.json eval_best.json; do cp $run/$f $dst/$clip/; done
 python -m polymimic.cli eval --checkpoint $dst/$clip.pt --trials 4 --out $dst/$clip/eval
-python -m polymimic.cli eval --checkpoint $dst/$clip.pt --trials 32 --trial-seed 1 --out $dst/$clip/eval_robust
+python -m polymimic.cli eval --checkpoint $dst/$clip.pt --trials 32 --trial-seed $robust_seed --out $dst/$clip/eval_robust
