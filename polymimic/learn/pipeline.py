@@ -298,9 +298,6 @@ def plan_jobs(
             )
             for ratio in dagger_ratios
         ]
-        # the scratch baseline first: it is the longest and depends on nothing
-        scratch = merge(pp.scratch, {"clips": pp.clips, "seed": seed})
-        jobs.append(Job(f"scratch {tag}", "scratch", scratch, runs_dir / tag / "scratch"))
         jobs += distill_jobs
         for ratio, dj in zip(dagger_ratios, distill_jobs, strict=True):
             jobs.append(
@@ -313,6 +310,10 @@ def plan_jobs(
                     after=dj.name,
                 )
             )
+        # the scratch baseline last: the chain's rows of a seed land first (it is the longest
+        # training and depends on nothing, so it then runs beside the next seed's chain)
+        scratch = merge(pp.scratch, {"clips": pp.clips, "seed": seed})
+        jobs.append(Job(f"scratch {tag}", "scratch", scratch, runs_dir / tag / "scratch"))
     return jobs
 
 
@@ -469,6 +470,9 @@ def run_pipeline(
             train_wall_s=summary.get("wall_s"),
             best_iteration=(summary.get("best") or {}).get("iteration"),
         )
+        if job.kind == "finetune":  # stage 3 must help at the end of its budget, not only at best
+            last = evaluate_checkpoint(job.run / "checkpoints" / "last.pt", perturbed=perturbed)
+            row["end_of_budget"] = _eval_row(last) | {"iteration": last["iteration"]}
         rows.setdefault(row_name, []).append(row)
         curves.setdefault(curve, {})[label] = out_dir / "runs" / slug
         finished.append(job)
@@ -562,6 +566,23 @@ def write_table(rows: dict[str, list[dict]], out_dir: Path, info: dict) -> list[
                 f"{r.get('samples') or ''} | "
                 f"{'' if wall is None else f'{wall / 60:.1f}'} | "
                 f"{r.get('best_iteration') or ''} |"
+            )
+    ends = [(name, r) for name, runs in rows.items() for r in runs if "end_of_budget" in r]
+    if ends:
+        md += [
+            "",
+            "Stage 3 at the end of its budget (`checkpoints/last.pt` of the run, beside the best "
+            "checkpoint above):",
+            "",
+            "| Experiment | seed | iteration | success | gt_err | robust success |",
+            "|---|---|---|---|---|---|",
+        ]
+        for name, r in ends:
+            e = r["end_of_budget"]
+            robust = f"{e['robust_success']:.4f}" if "robust_success" in e else ""
+            md.append(
+                f"| {name} | {r.get('seed', '')} | {e['iteration']} | {e['success']:.4f} | "
+                f"{e['gt_err']:.4f} | {robust} |"
             )
     atomic_write(md_path, lambda t: Path(t).write_text("\n".join(md) + "\n"))
     header = [
