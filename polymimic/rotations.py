@@ -236,31 +236,25 @@ def heading_rotation_inv(root_rotmat: Tensor) -> Tensor:
     return torch.stack([c, s, zero, -s, c, zero, zero, zero, one], dim=-1).reshape(-1, 3, 3)
 
 
-# Rotation-matrix entries of a unit wxyz quaternion as quadratic forms: entry = vec(q q^T) @ C.
-# Columns of C: R00, R10, R20 (the x axis), R02, R12, R22 (the z axis).
-_QUAD = {
-    "R00": {(0, 0): 1, (1, 1): 1, (2, 2): -1, (3, 3): -1},
-    "R10": {(1, 2): 2, (0, 3): 2},
-    "R20": {(1, 3): 2, (0, 2): -2},
-    "R02": {(1, 3): 2, (0, 2): 2},
-    "R12": {(2, 3): 2, (0, 1): -2},
-    "R22": {(0, 0): 1, (1, 1): -1, (2, 2): -1, (3, 3): 1},
-}
-_C = torch.zeros(16, 6)
-for _col, _entries in enumerate(_QUAD.values()):
-    for (_i, _j), _v in _entries.items():
-        _C[4 * _i + _j, _col] = float(_v)
+def quat_to_tan_norm_planes(q: Tensor) -> tuple[Tensor, ...]:
+    """The 6D tangent-normal rotation of unit quaternions (..., 4) as six contiguous planes
+    (...,): R00, R10, R20 (the rotated x axis), R02, R12, R22 (the rotated z axis).
+
+    Every product is taken on contiguous planes (one strided read of ``q``): on small batches
+    that is several times faster than elementwise kernels on the interleaved wxyz layout."""
+    w, x, y, z = q.movedim(-1, 0).contiguous()
+    ww, xx, yy, zz = w * w, x * x, y * y, z * z
+    xy, wz, xz, wy, yz, wx = x * y, w * z, x * z, w * y, y * z, w * x
+    return (ww + xx - yy - zz, 2 * (xy + wz), 2 * (xz - wy),
+            2 * (xz + wy), 2 * (yz - wx), ww - xx - yy + zz)  # fmt: skip
 
 
 def quat_to_tan_norm(q: Tensor) -> Tensor:
     """6D tangent-normal rotation of unit quaternions: (..., 4) -> (..., 2, 3).
 
     Row 0 is the rotated x axis (tangent), row 1 the rotated z axis (normal); reshape to
-    (..., 6) for the 6D vector. One outer product and one small matmul, instead of ~30
-    elementwise kernels.
-    """
-    outer = (q[..., :, None] * q[..., None, :]).reshape(*q.shape[:-1], 16)
-    return (outer @ _C.to(q.device, q.dtype)).reshape(*q.shape[:-1], 2, 3)
+    (..., 6) for the 6D vector."""
+    return torch.stack(quat_to_tan_norm_planes(q), dim=-1).reshape(*q.shape[:-1], 2, 3)
 
 
 # --------------------------------------------------------------------------------------------

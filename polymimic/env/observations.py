@@ -33,7 +33,7 @@ from __future__ import annotations
 import torch
 
 from polymimic import humanoid
-from polymimic.rotations import heading_rotation_inv, quat_to_tan_norm
+from polymimic.rotations import heading_rotation_inv, quat_to_tan_norm_planes
 
 Tensor = torch.Tensor
 
@@ -107,49 +107,54 @@ def tracking_obs(
     (spawn offsets removed from both or from neither); time_to_target: (N, K) seconds. Without
     targets (K = 0) this is the 358-dim self observation.
 
-    Every heading-frame vector is gathered into one (N, M, 3) tensor and rotated by a single
-    batched matmul; the result, flattened, is already in observation order.
+    Every heading-frame vector is written into one (N, M, 3) tensor and rotated by a single
+    batched matmul whose rows are already in observation order; the target rotations are
+    computed on contiguous component planes (:func:`~polymimic.rotations.
+    quat_to_tan_norm_planes`); no concatenation. Every value keeps the rounding of the
+    original formulation (einsum, cat): committed checkpoints re-evaluate bit for bit, and
+    closed-loop rollouts turn a last-bit change into 1e-5 m of gt_err.
     """
     n = body_pos.shape[0]
+    k = 0 if tgt_body_pos is None else tgt_body_pos.shape[1]
+    dtype, dev = body_pos.dtype, body_pos.device
     root_pos = body_pos[:, 0]
     h_inv_t = heading_rotation_inv(body_rotmat[:, 0]).transpose(1, 2)
-    ground = torch.as_tensor(ground_height, dtype=body_pos.dtype, device=body_pos.device)
-    root_h = root_pos[:, 2:3] - ground.reshape(-1, 1)
-    cur_axes = body_rotmat[..., 0::2].transpose(-1, -2)  # (N, 24, 2, 3): x and z axes
-    vectors = [
-        body_pos[:, 1:] - root_pos[:, None],
-        cur_axes.reshape(n, -1, 3),
-        body_lin_vel,
-        body_ang_vel,
-    ]
-    k = 0 if tgt_body_pos is None else tgt_body_pos.shape[1]
+    n_self = SELF_OBS_DIM - 1  # 119 vectors of 3
+    vectors = torch.empty(n, n_self // 3 + 4 * NB * k, 3, dtype=dtype, device=dev)
+    cur = vectors[:, : n_self // 3]
+    torch.sub(body_pos[:, 1:], root_pos[:, None], out=cur[:, : NB - 1])
+    # the x and z axes (columns 0 and 2) of each current body rotation
+    cur[:, NB - 1 : 3 * NB - 1].view(n, NB, 2, 3).copy_(body_rotmat[..., 0::2].transpose(-1, -2))
+    cur[:, 3 * NB - 1 : 4 * NB - 1] = body_lin_vel
+    cur[:, 4 * NB - 1 :] = body_ang_vel
     if k:
-        tgt_axes = quat_to_tan_norm(tgt_body_quat)  # (N, K, 24, 2, 3)
-        per_frame = torch.cat(
-            [
-                tgt_body_pos - root_pos[:, None, None],
-                tgt_body_pos - body_pos[:, None],
-                tgt_axes.reshape(n, k, -1, 3),
-            ],
-            dim=2,
-        )  # (N, K, 96, 3)
-        vectors.append(per_frame.reshape(n, -1, 3))
-    rotated = torch.bmm(torch.cat(vectors, dim=1), h_inv_t)  # (N, M, 3)
-    n_self = 3 * (NB - 1) + 6 * NB + 3 * NB + 3 * NB
-    parts = [root_h.expand(n, 1), rotated[:, : n_self // 3].reshape(n, n_self)]
+        tgt = vectors[:, n_self // 3 :].view(n, k, 4 * NB, 3)
+        torch.sub(tgt_body_pos, root_pos[:, None, None], out=tgt[:, :, :NB])
+        torch.sub(tgt_body_pos, body_pos[:, None], out=tgt[:, :, NB : 2 * NB])
+        # (K, N, 24) planes, so that a plane of the current bodies (N, 24) broadcasts over K
+        axes = quat_to_tan_norm_planes(tgt_body_quat.transpose(0, 1))
+        tgt[:, :, 2 * NB :].view(n, k, NB, 6).copy_(torch.stack(axes, dim=-1).transpose(0, 1))
+    rotated = torch.bmm(vectors, h_inv_t)  # (N, M, 3)
+    obs = torch.empty(n, obs_dim(k), dtype=dtype, device=dev)
+    ground = torch.as_tensor(ground_height, dtype=dtype, device=dev)
+    torch.sub(root_pos[:, 2:3], ground.reshape(-1, 1), out=obs[:, :1])
+    obs[:, 1:SELF_OBS_DIM] = rotated[:, : n_self // 3].reshape(n, n_self)
     if k:
-        # q_cur^-1 q_tgt as 6D: each target axis expressed in the current body frame, R^T a
-        rel = torch.einsum("nkbcj,nbji->nkbci", tgt_axes, body_rotmat)
-        frames = torch.cat(
-            [
-                rotated[:, n_self // 3 :].reshape(n, k, -1),
-                rel.reshape(n, k, -1),
-                time_to_target.reshape(n, k, 1).to(body_pos.dtype),
-            ],
-            dim=-1,
-        )  # (N, K, 433)
-        parts.append(frames.reshape(n, -1))
-    return torch.cat(parts, dim=-1)
+        frames = obs[:, SELF_OBS_DIM:].view(n, k, TARGET_OBS_DIM)
+        frames[:, :, : 12 * NB] = rotated[:, n_self // 3 :].reshape(n, k, 12 * NB)
+        # q_cur^-1 q_tgt as 6D: each target axis a expressed in the current body frame, R^T a,
+        # summed in the order and with the roundings of torch's bmm of such tiny matrices
+        r = body_rotmat.permute(2, 3, 0, 1).contiguous()  # r[j, i]: the plane (N, 24) of R_ji
+        rel = torch.empty(6, k, n, NB, dtype=dtype, device=dev)
+        for c in range(2):
+            a0, a1, a2 = axes[3 * c : 3 * c + 3]
+            for i in range(3):
+                out = torch.mul(a0, r[0, i], out=rel[3 * c + i])
+                out += a1 * r[1, i]  # two kernels, never one fused multiply-add
+                out += a2 * r[2, i]
+        frames[:, :, 12 * NB : 18 * NB].view(n, k, NB, 6).copy_(rel.permute(2, 1, 3, 0))
+        frames[:, :, -1] = time_to_target
+    return obs
 
 
 def self_obs(body_pos, body_rotmat, body_lin_vel, body_ang_vel, ground_height=0.0) -> Tensor:

@@ -118,8 +118,11 @@ class PPO:
         self.actor, self.critic, self.cfg = actor, critic, cfg
         # the learner's device: the actor's (cpu, or the simulator's cuda:K)
         self.device = next(actor.parameters()).device
-        self.actor_opt = torch.optim.Adam(actor.net.parameters(), lr=cfg.actor_lr)
-        self.critic_opt = torch.optim.Adam(critic.net.parameters(), lr=cfg.critic_lr)
+        # fused: one kernel per step for all tensors, 5x cheaper on the CPU than the default
+        # per-tensor loop (the same Adam; last-bit rounding differs)
+        fused = self.device.type in ("cpu", "cuda")
+        self.actor_opt = torch.optim.Adam(actor.net.parameters(), lr=cfg.actor_lr, fused=fused)
+        self.critic_opt = torch.optim.Adam(critic.net.parameters(), lr=cfg.critic_lr, fused=fused)
         # running stats of the value targets
         self.value_norm = ObsNormalizer(1, clip=1e9).to(self.device)
         self.params = [*actor.net.parameters(), *critic.net.parameters()]
@@ -150,6 +153,7 @@ class PPO:
             targets = returns
         train_actor = self.num_updates >= cfg.critic_warmup_iterations
         self.num_updates += 1
+        actor_in, critic_in = self._normalized_inputs(obs)
         n = obs.shape[0]
         mb = max(n // cfg.minibatches, 1)
         stats = {"actor_loss": 0.0, "value_loss": 0.0, "kl": 0.0, "clip_frac": 0.0}
@@ -163,9 +167,11 @@ class PPO:
             )
             for i in range(0, n - mb + 1, mb):
                 idx = perm[i : i + mb]
+                x_actor = actor_in.index_select(0, idx)
+                x_critic = x_actor if critic_in is None else critic_in.index_select(0, idx)
                 with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=cfg.bf16):
-                    mean, std = self.actor.act(obs[idx])
-                    v = self.critic(obs[idx])
+                    mean, std = self.actor.act_normalized(x_actor)
+                    v = self.critic.value_normalized(x_critic)
                 mean, v = mean.float(), v.float()
                 std = std.float()
                 var = std * std
@@ -211,6 +217,18 @@ class PPO:
         out = {k: v / max(count, 1) for k, v in stats.items()}
         out["actor_lr"] = self.actor_opt.param_groups[0]["lr"] if train_actor else 0.0
         return out
+
+    @torch.no_grad()
+    def _normalized_inputs(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """The actor's and the critic's normalised observations, computed once per update (the
+        statistics stay fixed during it); the critic's is None when its normaliser maps inputs
+        exactly as the actor's does (the usual case: both see the same rollouts). With bf16 they
+        are stored in bf16, the cast autocast would otherwise repeat at every minibatch."""
+        dtype = torch.bfloat16 if self.cfg.bf16 else obs.dtype
+        actor_in = self.actor.normalizer(obs).to(dtype)
+        if self.critic.normalizer.same_map(self.actor.normalizer):
+            return actor_in, None
+        return actor_in, self.critic.normalizer(obs).to(dtype)
 
     @torch.no_grad()
     def _check_weights(self, obs: torch.Tensor) -> None:

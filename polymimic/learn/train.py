@@ -20,7 +20,7 @@ from polymimic.learn.ppo import PPO, RolloutBuffer
 from polymimic.learn.trainer import Schedule, Trainer, to_cpu
 from polymimic.policy.checkpoint import check_obs_layout
 from polymimic.policy.loader import build_actor, build_critic, env_config_of, load_policy
-from polymimic.policy.networks import gaussian_log_prob
+from polymimic.policy.networks import gaussian_log_prob, update_normalizers
 
 
 class PPOTrainer(Trainer):
@@ -122,8 +122,7 @@ class PPOTrainer(Trainer):
         with torch.inference_mode():
             values = ppo.value(obs)
             for _ in range(buf.rewards.shape[0]):
-                actor.normalizer.update(obs)
-                self.critic.normalizer.update(obs)
+                update_normalizers((actor.normalizer, self.critic.normalizer), obs)
                 mean, std = actor.act(obs)
                 actions = mean + std * torch.randn_like(mean)
                 logp = gaussian_log_prob(mean, std, actions)

@@ -39,6 +39,27 @@ def mlp(in_dim: int, hidden: tuple[int, ...], out_dim: int, activation: str = "r
     return nn.Sequential(*layers)
 
 
+@torch.no_grad()
+def batch_moments(x: torch.Tensor) -> torch.Tensor:
+    """[count, sum, sum of squares] of a batch (..., D) in float64, summed over data-parallel
+    ranks: what :meth:`ObsNormalizer.merge` folds in (one pass for several normalisers)."""
+    x = x.reshape(-1, x.shape[-1]).double()
+    moments = torch.cat([x.new_tensor([x.shape[0]]), x.sum(0), (x * x).sum(0)])
+    if torch.distributed.is_available() and torch.distributed.is_initialized():
+        torch.distributed.all_reduce(moments)
+    return moments
+
+
+def update_normalizers(normalizers, x: torch.Tensor) -> None:
+    """:meth:`ObsNormalizer.update` of each of ``normalizers`` with the same batch ``x``, its
+    moments computed once."""
+    live = [m for m in normalizers if not m.frozen]
+    if live:
+        moments = batch_moments(x)
+        for m in live:
+            m.merge(moments)
+
+
 class ObsNormalizer(nn.Module):
     """Running mean/variance (parallel Welford), clamped output; frozen with ``.frozen = True``."""
 
@@ -53,17 +74,16 @@ class ObsNormalizer(nn.Module):
 
     @torch.no_grad()
     def update(self, x: torch.Tensor) -> None:
-        if self.frozen:
-            return
-        x = x.reshape(-1, x.shape[-1]).double()
-        # [count, sum, sum of squares], merged across data-parallel ranks
-        moments = torch.cat([x.new_tensor([x.shape[0]]), x.sum(0), (x * x).sum(0)])
-        if torch.distributed.is_available() and torch.distributed.is_initialized():
-            torch.distributed.all_reduce(moments)
+        if not self.frozen:
+            self.merge(batch_moments(x))
+
+    @torch.no_grad()
+    def merge(self, moments: torch.Tensor) -> None:
+        """Fold in a batch's :func:`batch_moments` (parallel Welford); frozen: nothing."""
         n = moments[0].item()
-        if n == 0:
+        if self.frozen or n == 0:
             return
-        d = x.shape[-1]
+        d = self.mean.shape[0]
         b_mean = moments[1 : 1 + d] / n
         b_var = (moments[1 + d :] / n - b_mean**2).clamp_min(0.0)
         total = self.count + n
@@ -74,9 +94,18 @@ class ObsNormalizer(nn.Module):
         self.var.copy_((m2 / total).float())
         self.count.copy_(total)
 
+    def same_map(self, other: ObsNormalizer) -> bool:
+        """Whether ``other`` normalises every input exactly as this one does."""
+        return (
+            self.clip == other.clip
+            and self.eps == other.eps
+            and torch.equal(self.mean, other.mean)
+            and torch.equal(self.var, other.var)
+        )
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        y = (x - self.mean) / torch.sqrt(self.var + self.eps)
-        return y.clamp(-self.clip, self.clip)
+        y = (x - self.mean).div_(torch.sqrt(self.var + self.eps))  # in place: one allocation
+        return y.clamp_(-self.clip, self.clip)
 
 
 class Actor(nn.Module):
@@ -102,7 +131,11 @@ class Actor(nn.Module):
         self.register_buffer("log_std", torch.full((act_dim,), math.log(action_std)))
 
     def act(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        mean = self.net(self.normalizer(obs))
+        return self.act_normalized(self.normalizer(obs))
+
+    def act_normalized(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """:meth:`act` on observations already passed through ``self.normalizer``."""
+        mean = self.net(x)
         return mean, self.log_std.exp().expand_as(mean)
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
@@ -126,4 +159,8 @@ class Critic(nn.Module):
         self.net = mlp(obs_dim, hidden, 1, activation)
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        return self.net(self.normalizer(obs)).squeeze(-1)
+        return self.value_normalized(self.normalizer(obs))
+
+    def value_normalized(self, x: torch.Tensor) -> torch.Tensor:
+        """The value of observations already passed through ``self.normalizer``."""
+        return self.net(x).squeeze(-1)
