@@ -178,6 +178,8 @@ def test_now_and_future_alignment_and_clamping(clips, lib64):
         torch.testing.assert_close(fut.body_pos[:, k - 1], want.body_pos)
         torch.testing.assert_close(fut.qpos[:, k - 1], want.qpos)
         torch.testing.assert_close(fut.body_quat[:, k - 1], want.body_quat)
+    # the future frames are poses alone: no velocities blended
+    assert fut.qvel is None and fut.dof_vel is None and fut.body_lin_vel is None
     assert not torch.allclose(fut.body_pos[0, 0], now.body_pos[0])  # k = 1 is t + dt, not t
     # clip 0 is at frame 0 at t = 0 and 30 fps: k = 1 is exactly its next stored frame
     np.testing.assert_allclose(fut.body_pos[0, 0].numpy(), clips[0].body_pos[1], atol=1e-12)

@@ -133,7 +133,9 @@ def tracking_obs(
         torch.sub(tgt_body_pos, body_pos[:, None], out=tgt[:, :, NB : 2 * NB])
         # (K, N, 24) planes, so that a plane of the current bodies (N, 24) broadcasts over K
         axes = quat_to_tan_norm_planes(tgt_body_quat.transpose(0, 1))
-        tgt[:, :, 2 * NB :].view(n, k, NB, 6).copy_(torch.stack(axes, dim=-1).transpose(0, 1))
+        tgt_axes = tgt[:, :, 2 * NB :].view(n, k, NB, 6)
+        for j, plane in enumerate(axes):
+            tgt_axes[..., j] = plane.transpose(0, 1)
     rotated = torch.bmm(vectors, h_inv_t)  # (N, M, 3)
     obs = torch.empty(n, obs_dim(k), dtype=dtype, device=dev)
     ground = torch.as_tensor(ground_height, dtype=dtype, device=dev)

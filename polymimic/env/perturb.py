@@ -237,24 +237,29 @@ def yaw_quat_mul(q: Tensor, cos_half: Tensor, sin_half: Tensor) -> Tensor:
 
 
 def transform_state(st: MotionState, t: YawShift) -> MotionState:
-    """The reference state ``st`` (leading shape (N,) or (N, K)) moved by ``t``."""
+    """The reference state ``st`` (leading shape (N,) or (N, K)) moved by ``t`` (a state of
+    poses alone stays one)."""
     qpos = st.qpos.clone()
-    qvel = st.qvel.clone()
     shift = t.shift.reshape(t.shift.shape[0], *([1] * (st.root_pos.dim() - 2)), 3)
     qpos[..., :3] = rotate_z(st.root_pos, t.cos, t.sin) + shift
     qpos[..., 3:7] = yaw_quat_mul(st.root_quat, t.cos_half, t.sin_half)
-    qvel[..., :3] = rotate_z(st.qvel[..., :3], t.cos, t.sin)  # world; [3:6] is in the root frame
+    qvel = lin = ang = None
+    if st.qvel is not None:
+        qvel = st.qvel.clone()
+        qvel[..., :3] = rotate_z(st.qvel[..., :3], t.cos, t.sin)  # world; [3:6]: root frame
+        lin = rotate_z(st.body_lin_vel, t.cos, t.sin)
+        ang = rotate_z(st.body_ang_vel, t.cos, t.sin)
     return MotionState(
         root_pos=qpos[..., :3],
         root_quat=qpos[..., 3:7],
         qpos=qpos,
         qvel=qvel,
         dof_pos=qpos[..., 7:],
-        dof_vel=qvel[..., 6:],
+        dof_vel=None if qvel is None else qvel[..., 6:],
         body_pos=rotate_z(st.body_pos, t.cos, t.sin) + shift[..., None, :],
         body_quat=yaw_quat_mul(st.body_quat, t.cos_half, t.sin_half),
-        body_lin_vel=rotate_z(st.body_lin_vel, t.cos, t.sin),
-        body_ang_vel=rotate_z(st.body_ang_vel, t.cos, t.sin),
+        body_lin_vel=lin,
+        body_ang_vel=ang,
         foot_contacts=st.foot_contacts,
     )
 

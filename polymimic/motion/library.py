@@ -11,7 +11,7 @@ queries. :meth:`MotionLibrary.now_and_future` is the env's query: now and K cont
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -26,14 +26,16 @@ from polymimic.motion.clip import Clip, load_clip
 Tensor = torch.Tensor
 
 _NB = humanoid.NUM_BODIES
-# Layout of the packed per-frame float vector (lerped; the root quaternion slot of qpos is
-# then overwritten by its slerp, so qpos comes out as one contiguous block with no copy).
+# Layout of the packed per-frame vectors (lerped): poses (the root quaternion slot of qpos is
+# then overwritten by its slerp) and velocities apart, so that a query of poses alone (the env's
+# future frames) reads and blends only those.
 _QPOS = slice(0, humanoid.NQ)
-_QVEL = slice(_QPOS.stop, _QPOS.stop + humanoid.NV)
-_BODY_POS = slice(_QVEL.stop, _QVEL.stop + 3 * _NB)
-_BODY_LIN = slice(_BODY_POS.stop, _BODY_POS.stop + 3 * _NB)
+_BODY_POS = slice(_QPOS.stop, _QPOS.stop + 3 * _NB)
+_POSE_DIM = _BODY_POS.stop
+_QVEL = slice(0, humanoid.NV)
+_BODY_LIN = slice(_QVEL.stop, _QVEL.stop + 3 * _NB)
 _BODY_ANG = slice(_BODY_LIN.stop, _BODY_LIN.stop + 3 * _NB)
-_VEC_DIM = _BODY_ANG.stop
+_VEL_DIM = _BODY_ANG.stop
 # Packed quaternions per frame: 0 = root (qpos[3:7]), 1..24 = body_quat (all slerped).
 _NQUAT = 1 + _NB
 
@@ -43,40 +45,41 @@ class MotionState:
     """Reference state; every field has the query's leading shape (e.g. [N] or [N, K]).
 
     Fields are views into shared per-query buffers (``root_pos`` is ``qpos[..., :3]``, and so
-    on): clone a field before changing it in place.
+    on): clone a field before changing it in place. A state of poses alone (the future frames
+    of :meth:`MotionLibrary.now_and_future`) has ``None`` for the four velocity fields.
     """
 
     root_pos: Tensor  # (..., 3) world
     root_quat: Tensor  # (..., 4) wxyz
     qpos: Tensor  # (..., 76)
-    qvel: Tensor  # (..., 75); root angular velocity in the root frame, as MuJoCo
+    qvel: Tensor | None  # (..., 75); root angular velocity in the root frame, as MuJoCo
     dof_pos: Tensor  # (..., 69)
-    dof_vel: Tensor  # (..., 69)
+    dof_vel: Tensor | None  # (..., 69)
     body_pos: Tensor  # (..., 24, 3) world
     body_quat: Tensor  # (..., 24, 4) world, wxyz
-    body_lin_vel: Tensor  # (..., 24, 3) world
-    body_ang_vel: Tensor  # (..., 24, 3) world
+    body_lin_vel: Tensor | None  # (..., 24, 3) world
+    body_ang_vel: Tensor | None  # (..., 24, 3) world
     foot_contacts: Tensor  # (..., 4) bool, nearest frame (humanoid.FOOT_BODIES order)
 
-    def reshape(self, *shape: int) -> MotionState:
-        """The same state with new leading dimensions (trailing per-field ones are kept)."""
-        out = {}
-        for f in fields(self):
-            v = getattr(self, f.name)
-            trailing = v.shape[v.dim() - _TRAILING_DIMS[f.name] :]
-            out[f.name] = v.reshape(*shape, *trailing)
-        return MotionState(**out)
 
-
-_TRAILING_DIMS = {
-    "root_pos": 1, "root_quat": 1, "qpos": 1, "qvel": 1, "dof_pos": 1, "dof_vel": 1,
-    "body_pos": 2, "body_quat": 2, "body_lin_vel": 2, "body_ang_vel": 2, "foot_contacts": 1,
-}  # fmt: skip
-
-
-def _frames(st: MotionState, index) -> MotionState:
-    """The same state indexed along its leading dimensions (views, as the fields are)."""
-    return MotionState(**{f.name: getattr(st, f.name)[index] for f in fields(st)})
+def _state_of(pose: Tensor, quat: Tensor, vel: Tensor | None, contacts: Tensor) -> MotionState:
+    """The fields of blended frames (any equal leading shape): views of ``pose`` (..., 148),
+    ``quat`` (..., 25, 4) and ``vel`` (..., 219; None: a state of poses alone)."""
+    qpos = pose[..., _QPOS]
+    qvel = None if vel is None else vel[..., _QVEL]
+    return MotionState(
+        root_pos=qpos[..., :3],
+        root_quat=qpos[..., 3:7],
+        qpos=qpos,
+        qvel=qvel,
+        dof_pos=qpos[..., 7:],
+        dof_vel=None if vel is None else qvel[..., 6:],
+        body_pos=pose[..., _BODY_POS].unflatten(-1, (_NB, 3)),
+        body_quat=quat[..., 1:, :],
+        body_lin_vel=None if vel is None else vel[..., _BODY_LIN].unflatten(-1, (_NB, 3)),
+        body_ang_vel=None if vel is None else vel[..., _BODY_ANG].unflatten(-1, (_NB, 3)),
+        foot_contacts=contacts,
+    )
 
 
 class MotionLibrary:
@@ -110,16 +113,17 @@ class MotionLibrary:
         fps = np.array([c.fps for c in clips], dtype=np.float64)
         self.total_frames = int(lengths.sum())
 
-        vec = np.zeros((self.total_frames, _VEC_DIM))
+        pose = np.zeros((self.total_frames, _POSE_DIM))
+        vel = np.zeros((self.total_frames, _VEL_DIM))
         quat = np.zeros((self.total_frames, _NQUAT, 4))
         contacts = np.zeros((self.total_frames, len(humanoid.FOOT_BODIES)), dtype=bool)
         for c, s, n in zip(clips, starts, lengths, strict=True):
             f = slice(int(s), int(s + n))
-            vec[f, _QPOS] = c.qpos
-            vec[f, _QVEL] = c.qvel
-            vec[f, _BODY_POS] = c.body_pos.reshape(n, -1)
-            vec[f, _BODY_LIN] = c.body_lin_vel.reshape(n, -1)
-            vec[f, _BODY_ANG] = c.body_ang_vel.reshape(n, -1)
+            pose[f, _QPOS] = c.qpos
+            pose[f, _BODY_POS] = c.body_pos.reshape(n, -1)
+            vel[f, _QVEL] = c.qvel
+            vel[f, _BODY_LIN] = c.body_lin_vel.reshape(n, -1)
+            vel[f, _BODY_ANG] = c.body_ang_vel.reshape(n, -1)
             q = np.concatenate([c.qpos[:, None, 3:7], c.body_quat], axis=1)
             quat[f] = rot.continuous_quats(q)  # so slerp between neighbours is the shortest path
             contacts[f] = c.foot_contacts
@@ -130,7 +134,8 @@ class MotionLibrary:
         phi[starts + lengths - 1] = 0.0  # never blended across clips
         self._phi = torch.as_tensor(phi, dtype=dtype, device=self.device)
         self._inv_sinc = torch.as_tensor(1.0 / np.sinc(phi), dtype=dtype, device=self.device)
-        self._vec = torch.as_tensor(vec, dtype=dtype, device=self.device)
+        self._pose = torch.as_tensor(pose, dtype=dtype, device=self.device)
+        self._vel = torch.as_tensor(vel, dtype=dtype, device=self.device)
         self._quat = torch.as_tensor(quat, dtype=dtype, device=self.device)
         self._contacts = torch.as_tensor(contacts, device=self.device)
 
@@ -173,9 +178,50 @@ class MotionLibrary:
         """Reference state of clip ``clip_ids[i]`` at ``times[i]`` s; any equal leading shape."""
         ids = torch.as_tensor(clip_ids, device=self.device).long()
         t = torch.as_tensor(times, device=self.device, dtype=torch.float64)
-        shape = torch.broadcast_shapes(ids.shape, t.shape)
+        shape = ids.shape if ids.shape == t.shape else torch.broadcast_shapes(ids.shape, t.shape)
         ids = ids.expand(shape).reshape(-1)
         t = t.expand(shape).reshape(-1)
+        f0, w, near = self._frame_pairs(ids, t)
+        pose, quat = self._blend_poses(f0, w)
+        vel = self._blend(self._vel, f0, w)
+        contacts = self._contacts.index_select(0, near)
+        return _state_of(pose.view(*shape, _POSE_DIM), quat.view(*shape, _NQUAT, 4),
+                         vel.view(*shape, _VEL_DIM), contacts.view(*shape, -1))  # fmt: skip
+
+    def now_and_future(
+        self, clip_ids: Tensor, times: Tensor, num_future: int, dt: float
+    ) -> tuple[MotionState, MotionState, Tensor]:
+        """Reference states of clips ``clip_ids`` (N,) now and ``num_future`` control steps ahead.
+
+        One batched query at ``times`` (N,) s and at ``times + k * dt``, k = 1..num_future,
+        each future time clamped to its clip's end. Returns ``(now, future, time_to)``: ``now``
+        [N], the poses alone of ``future`` [N, num_future] (what observations and residual
+        targets read; its velocity fields are None), and ``time_to`` (N, num_future) float32,
+        the seconds from now to each future frame (k * dt, less near the clip end). Every field
+        equals that of :meth:`state` at the same time.
+        """
+        if num_future < 1:
+            raise ValueError(f"num_future must be >= 1, got {num_future}")
+        ids = torch.as_tensor(clip_ids, device=self.device).long()
+        t = torch.as_tensor(times, device=self.device, dtype=torch.float64)
+        n, k1 = len(ids), num_future + 1
+        k = torch.arange(1, k1, dtype=torch.float64, device=self.device)
+        future_t = torch.minimum(
+            t[:, None] + k * float(dt), self._dur64.index_select(0, ids)[:, None]
+        )
+        all_t = torch.cat([t[:, None], future_t], dim=1)  # (N, K + 1)
+        f0, w, near = self._frame_pairs(ids[:, None].expand(n, k1).reshape(-1), all_t.view(-1))
+        pose, quat = self._blend_poses(f0, w)
+        pose, quat = pose.view(n, k1, _POSE_DIM), quat.view(n, k1, _NQUAT, 4)
+        contacts = self._contacts.index_select(0, near).view(n, k1, -1)
+        vel_now = self._blend(self._vel, f0.view(n, k1)[:, 0], w.view(n, k1)[:, 0])
+        now = _state_of(pose[:, 0], quat[:, 0], vel_now, contacts[:, 0])
+        future = _state_of(pose[:, 1:], quat[:, 1:], None, contacts[:, 1:])
+        return now, future, (future_t - t[:, None]).float()
+
+    def _frame_pairs(self, ids: Tensor, t: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """(M,) clip ids and times -> the first frame of each blended pair, its blend weight
+        and the nearest frame (foot contacts)."""
 
         # index math in float64 so frame times land on their frames in long clips too;
         # index_select, not fancy indexing: the same rows, 3x faster on the CPU
@@ -187,56 +233,24 @@ class MotionLibrary:
         u = t * per_clip(self._fps64)
         i0 = torch.minimum(u.floor().long(), per_clip(self._last_pair))
         w = (u - i0).clamp_(0.0, 1.0).to(self.dtype)
-        f0 = start + i0
         near = start + torch.minimum(u.round().long(), per_clip(self.num_frames) - 1)
+        return start + i0, w, near
 
-        f1 = f0 + 1
-        vec = self._vec.index_select(0, f0).lerp_(self._vec.index_select(0, f1), w[:, None])
+    @staticmethod
+    def _blend(table: Tensor, f0: Tensor, w: Tensor) -> Tensor:
+        """Rows ``f0`` of ``table`` lerped towards rows ``f0 + 1`` by ``w``, (M, D)."""
+        return table.index_select(0, f0).lerp_(table.index_select(0, f0 + 1), w[:, None])
+
+    def _blend_poses(self, f0: Tensor, w: Tensor) -> tuple[Tensor, Tensor]:
+        """Blended poses (M, 148) (qpos and body positions) and quaternions (M, 25, 4)."""
+        pose = self._blend(self._pose, f0, w)
         # slerp; neighbours were sign-aligned at load, so this is the shortest path
         phi, inv_sinc = self._phi.index_select(0, f0), self._inv_sinc.index_select(0, f0)
         w0, w1 = rot.slerp_weights(phi, inv_sinc, w[:, None])
         quat = self._quat.index_select(0, f0).mul_(w0[..., None])
-        quat.addcmul_(self._quat.index_select(0, f1), w1[..., None])
-        vec[:, 3:7] = quat[:, 0]
-        qpos, qvel = vec[:, _QPOS], vec[:, _QVEL]
-        n = len(ids)
-        out = MotionState(
-            root_pos=qpos[:, :3],
-            root_quat=qpos[:, 3:7],
-            qpos=qpos,
-            qvel=qvel,
-            dof_pos=qpos[:, 7:],
-            dof_vel=qvel[:, 6:],
-            body_pos=vec[:, _BODY_POS].reshape(n, _NB, 3),
-            body_quat=quat[:, 1:],
-            body_lin_vel=vec[:, _BODY_LIN].reshape(n, _NB, 3),
-            body_ang_vel=vec[:, _BODY_ANG].reshape(n, _NB, 3),
-            foot_contacts=self._contacts.index_select(0, near),
-        )
-        return out.reshape(*shape)
-
-    def now_and_future(
-        self, clip_ids: Tensor, times: Tensor, num_future: int, dt: float
-    ) -> tuple[MotionState, MotionState, Tensor]:
-        """Reference states of clips ``clip_ids`` (N,) now and ``num_future`` control steps ahead.
-
-        One batched :meth:`state` query at ``times`` (N,) s and at ``times + k * dt``,
-        k = 1..num_future, each future time clamped to its clip's end. Returns ``(now, future,
-        time_to)``: ``now`` [N], ``future`` [N, num_future], and ``time_to`` (N, num_future)
-        float32, the seconds from now to each future frame (k * dt, less near the clip end).
-        """
-        if num_future < 1:
-            raise ValueError(f"num_future must be >= 1, got {num_future}")
-        ids = torch.as_tensor(clip_ids, device=self.device).long()
-        t = torch.as_tensor(times, device=self.device, dtype=torch.float64)
-        k = torch.arange(1, num_future + 1, dtype=torch.float64, device=self.device)
-        ahead = k * float(dt)
-        future_t = torch.minimum(t[:, None] + ahead, self._dur64[ids][:, None])
-        all_t = torch.cat([t[:, None], future_t], dim=1)
-        st = self.state(ids[:, None].expand(all_t.shape), all_t)
-        now = _frames(st, (slice(None), 0))
-        future = _frames(st, (slice(None), slice(1, None)))
-        return now, future, (future_t - t[:, None]).float()
+        quat.addcmul_(self._quat.index_select(0, f0 + 1), w1[..., None])
+        pose[:, 3:7] = quat[:, 0]
+        return pose, quat
 
     def sample(
         self, n: int, generator: torch.Generator | None = None, start_prob: float = 0.0
