@@ -3,7 +3,13 @@ import math
 import torch
 
 from polymimic.learn.ppo import PPO, PPOConfig, RolloutBuffer, compute_gae
-from polymimic.policy.networks import Actor, Critic, ObsNormalizer, gaussian_log_prob
+from polymimic.policy.networks import (
+    Actor,
+    Critic,
+    ObsNormalizer,
+    gaussian_log_prob,
+    update_normalizers,
+)
 
 
 def test_gae_hand_computed_with_truncation_and_termination():
@@ -41,6 +47,33 @@ def test_normalizer_running_stats_match_batch_stats():
     torch.testing.assert_close(norm.mean, data.mean(0), atol=1e-5, rtol=1e-5)
     torch.testing.assert_close(norm.var, data.var(0, unbiased=False), atol=1e-4, rtol=1e-4)
     assert norm(data).abs().max() <= 5.0
+
+
+def test_normalizers_updated_together_match_one_by_one_and_frozen_ones_stay():
+    data = torch.randn(50, 4) * 3 + 1
+    together = [ObsNormalizer(4), ObsNormalizer(4), ObsNormalizer(4)]
+    together[2].frozen = True
+    alone = ObsNormalizer(4)
+    for chunk in data.split(17):
+        update_normalizers(together, chunk)
+        alone.update(chunk)
+    for n in together[:2]:
+        assert torch.equal(n.mean, alone.mean) and torch.equal(n.var, alone.var)
+        assert n.same_map(alone)
+    assert torch.equal(together[2].mean, torch.zeros(4)) and not together[2].same_map(alone)
+
+
+def test_update_inputs_use_each_networks_own_normalizer():
+    actor, critic = Actor(3, 2, hidden=(8,)), Critic(3, hidden=(8,))
+    ppo = PPO(actor, critic, PPOConfig())
+    obs = torch.randn(10, 3) * 3
+    update_normalizers((actor.normalizer, critic.normalizer), obs)
+    actor_in, critic_in = ppo._normalized_inputs(obs)
+    assert critic_in is None and torch.equal(actor_in, actor.normalizer(obs))  # shared
+    critic.normalizer.update(obs[:4])  # the critic's statistics move on alone
+    actor_in, critic_in = ppo._normalized_inputs(obs)
+    assert torch.equal(actor_in, actor.normalizer(obs))
+    assert torch.equal(critic_in, critic.normalizer(obs)) and not torch.equal(critic_in, actor_in)
 
 
 def test_actor_has_fixed_std_and_small_initial_output():
