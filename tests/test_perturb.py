@@ -203,9 +203,9 @@ def test_perturbed_evaluation_of_a_committed_expert_reproduces(tmp_path, capsys)
     assert float(row["robust_success"]) == c["robust_success"]
 
 
-# `polymimic eval --checkpoint skip_to_stand --trials 2` (seed 0): both trials fall, the first
-# after 0.37 s (the expert replays its clip; issue 13)
-RECORD = {"robust_success": 0.0, "robust_gt_err": 1.1564315645632401, "failed_trials": 2}
+# `polymimic eval --checkpoint skip_to_stand --trials 2` (seed 0) of the robust expert: both
+# trials tracked (the expert before the robust recipe fell in both, the first after 0.37 s)
+RECORD = {"robust_success": 1.0, "robust_gt_err": 0.04840303778671068, "failed_trials": 0}
 
 
 @pytest.mark.parametrize(
