@@ -181,9 +181,18 @@ def _expert_path(experts_dir: Path, clip: str) -> Path | None:
     return None
 
 
+def _display_path(path) -> str:
+    """A path as Table 1 prints it: relative to the working directory when inside it."""
+    p = Path(str(path))
+    try:
+        return str(p.resolve().relative_to(Path.cwd().resolve())) if str(path) else ""
+    except ValueError:
+        return str(path)
+
+
 def _eval_row(results: dict) -> dict:
     row = {
-        "checkpoint": str(results.get("checkpoint", "")),
+        "checkpoint": _display_path(results.get("checkpoint", "")),
         "success": results["success"],
         "gt_err": results["gt_err"],
         "clips": {k: (v["success"], v["gt_err"]) for k, v in results["clips"].items()},
