@@ -18,8 +18,12 @@ WALK = SHIPPED_EXPERTS / "walk.pt"
 
 @pytest.fixture(scope="module")
 def walk_raw():
-    """walk.pt as torch.load gives it (config and obs_layout JSON text, no checksum)."""
-    return torch.load(WALK, weights_only=True)
+    """walk.pt as torch.load gives it (config and obs_layout JSON text), without its checksum:
+    the structural checks are what the mutations below exercise (and a checkpoint written
+    before checksums existed has none)."""
+    raw = torch.load(WALK, weights_only=True)
+    raw.pop(ckpt.CHECKSUM_KEY, None)
+    return raw
 
 
 def _fresh(raw):
@@ -179,7 +183,10 @@ def test_the_cli_refuses_a_bad_checkpoint_before_building_any_env(
 
 def test_a_checksum_is_written_and_verified(walk_raw, tmp_path):
     data = ckpt.load_checkpoint(WALK)
-    assert ckpt.CHECKSUM_KEY not in torch.load(WALK, weights_only=True)  # committed: none
+    unsummed = tmp_path / "unsummed.pt"  # as written before checksums existed: still loads
+    torch.save(walk_raw, unsummed)
+    assert ckpt.CHECKSUM_KEY not in torch.load(unsummed, weights_only=True)
+    ckpt.load_checkpoint(unsummed)
     path = ckpt.save_checkpoint(tmp_path / "walk.pt", data)
     raw = torch.load(path, weights_only=True)
     assert raw["checksum"] == ckpt.content_checksum(raw) and len(raw["checksum"]) == 64

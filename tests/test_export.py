@@ -50,7 +50,8 @@ def test_export_writes_one_onnx_and_metadata(checkpoint, tmp_path):
     np.testing.assert_allclose(meta["kp"], humanoid.KP)
     np.testing.assert_allclose(meta["kd"], humanoid.KD)
     assert meta["control_dt"] == pytest.approx(meta["physics_timestep"] * meta["substeps"])
-    assert meta["control_dt"] == pytest.approx(1 / 30) and meta["substeps"] == 4
+    assert meta["control_dt"] == pytest.approx(1 / 30) and meta["substeps"] == 2
+    assert meta["armature"] == 0.15  # the run's physics, not the MJCF's 0.02
     assert meta["action"]["mode"] == "absolute" and meta["action"]["scale"] == pytest.approx(np.pi)
     assert "pd_target" in meta["action"] and meta["clips"] == ["walk"]
 

@@ -386,7 +386,8 @@ def test_walk_expert_tracks_the_export_the_y_up_smplx_and_the_phc_pickle(tmp_pat
     names = [c.name for c in clips]
     res = summarize(run_trials(policy.actor, policy.make_env(clips=clips)), names)["clips"]
     base = res["walk"]
-    assert base["success"] and base["gt_err"] == pytest.approx(0.054, abs=3e-3)
+    saved = json.loads((SHIPPED_EXPERTS / "walk" / "eval.json").read_text())["gt_err"]
+    assert base["success"] and base["gt_err"] == pytest.approx(saved, abs=3e-3)
     for name in names[1:]:
         assert res[name]["success"], (name, res[name])
         assert res[name]["gt_err"] == pytest.approx(base["gt_err"], abs=2e-3), (name, res)
