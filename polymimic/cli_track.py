@@ -180,7 +180,7 @@ def _cmd_track(args) -> None:
     ckpt = args.checkpoint or demo_policy()[1]
     policy = load_policy(ckpt, backend="cpu")
     if args.adapt is not None:  # its settings refused now, not after the evaluation
-        args.preset = args.preset or "cpu"
+        args.preset = args.preset or "robust"
         adapt_config(policy, list(policy.clips), args.adapt, args.preset, args.set)
     print(f"policy: {ckpt} ({policy.kind or 'policy'} of {len(policy.clips)} clip(s))")
     clips_dir = out / "clips"
@@ -275,7 +275,7 @@ def add_commands(sub) -> None:
         "and report before / after on both",
     )  # fmt: skip
     t.add_argument(
-        "--preset", help="--adapt: the pipeline preset whose stage-3 settings it uses (cpu)"
+        "--preset", help="--adapt: the pipeline preset whose stage-3 settings it uses (robust)"
     )
     _add_set(t, "of the --adapt fine-tune, e.g. --set ppo.actor_lr=1e-5 --set eval_trials=4")
     t.set_defaults(func=_cmd_track)

@@ -262,7 +262,7 @@ def adapt_config(
     student,
     clips: list[str],
     minutes: float,
-    preset: str = "cpu",
+    preset: str = "robust",
     overrides: list[str] | None = None,
 ) -> TrainConfig:
     """The PPO fine-tune of ``student`` (a loaded Policy) on ``clips`` for ``minutes``: the
