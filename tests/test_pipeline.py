@@ -79,7 +79,17 @@ def test_distill_bad_inputs(tmp_path, experts):
         DistillTrainer(cfg, tmp_path / "e")
 
 
-def test_smoke_pipeline_writes_table_and_plots(tmp_path, experts, capsys):
+def test_smoke_pipeline_writes_table_and_plots(tmp_path, experts, capsys, monkeypatch):
+    from polymimic.learn import pipeline
+
+    written = []  # (finished, planned, rows) of every table write: rows land as runs finish
+    real_write = pipeline.write_table
+
+    def spy(rows, out_dir, info):
+        written.append((info.get("finished_trainings"), info.get("planned_trainings"), len(rows)))
+        return real_write(rows, out_dir, info)
+
+    monkeypatch.setattr(pipeline, "write_table", spy)
     edir = tmp_path / "experts"
     edir.mkdir()
     for clip, p in experts.items():
@@ -99,7 +109,10 @@ def test_smoke_pipeline_writes_table_and_plots(tmp_path, experts, capsys):
         "0,0.75",
     ]
     assert main(args) == 0
+    assert [w[0] for w in written[:5]] == [1, 2, 3, 4, 5] and written[0][1] == 5
+    assert written[0][2] < written[-1][2] and written[-1][:2] == (5, 5)
     table = (out / "table1.md").read_text()
+    assert "Partial" not in table and "Stage 3 at the end of its budget" in table
     for row in (
         "Stage 1: Expert walk",
         "Stage 2: BC w/o DAgger",
