@@ -444,7 +444,8 @@ def run_pipeline(
             f"Direct PPO ({tag})",
         )  # fmt: skip
     row_order = [f"Stage 1: Expert {c}" for c in pp.clips]
-    row_order += list(dict.fromkeys(o[0] for o in outputs.values()))
+    names = list(dict.fromkeys(o[0] for o in outputs.values()))
+    row_order += sorted(names, key=lambda n: ("Stage 2" not in n, "Stage 3" not in n))
     finished: list[Job] = []
 
     def info_now() -> dict:
