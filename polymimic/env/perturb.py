@@ -249,13 +249,9 @@ def transform_state(st: MotionState, t: YawShift) -> MotionState:
         qvel[..., :3] = rotate_z(st.qvel[..., :3], t.cos, t.sin)  # world; [3:6]: root frame
         lin = rotate_z(st.body_lin_vel, t.cos, t.sin)
         ang = rotate_z(st.body_ang_vel, t.cos, t.sin)
-    return MotionState(
-        root_pos=qpos[..., :3],
-        root_quat=qpos[..., 3:7],
+    return MotionState.of(
         qpos=qpos,
         qvel=qvel,
-        dof_pos=qpos[..., 7:],
-        dof_vel=None if qvel is None else qvel[..., 6:],
         body_pos=rotate_z(st.body_pos, t.cos, t.sin) + shift[..., None, :],
         body_quat=yaw_quat_mul(st.body_quat, t.cos_half, t.sin_half),
         body_lin_vel=lin,

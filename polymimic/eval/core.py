@@ -282,7 +282,8 @@ def run_groups(
     on the batch's row count (the BLAS picks kernels by shape, and for ~16-128 rows by thread
     count too; the walk expert scores 0.0542 in a batch of 1, 0.0528 in one of 2), not on the
     other rows' values, and the physics of an env does not depend on its batch. So a row's
-    results are bitwise those of one env of N rows (on the same number of torch threads).
+    results are bitwise those of one env of N rows; the actor runs on one torch thread so that
+    they do not depend on the machine either.
     """
     if not all(env.eval_mode for env in envs):
         raise ValueError("run_trials needs eval-mode envs")
@@ -307,8 +308,6 @@ def run_groups(
     err_max = torch.zeros(n, dtype=torch.float64, device=device)
     first_failure = torch.full((n,), -1, dtype=torch.long, device=device)
     for step in range(max(ends)):
-        # one thread: a float32 matmul's rounding depends on the thread count for some batch
-        # sizes, and evaluation figures must not depend on the machine
         with torch_threads(1):
             mean, _ = actor.act(obs)
         gt = torch.zeros(n, dtype=torch.float64, device=device)

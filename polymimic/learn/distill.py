@@ -11,7 +11,6 @@ trained on it by the negative log-likelihood of the expert action under its Gaus
 from __future__ import annotations
 
 import json
-import math
 from pathlib import Path
 
 import torch
@@ -32,14 +31,6 @@ from polymimic.learn.trainer import Schedule, Trainer, to_cpu
 from polymimic.policy.checkpoint import check_obs_layout
 from polymimic.policy.loader import build_actor, env_config_of, load_policy
 from polymimic.policy.networks import Actor, gaussian_log_prob
-
-
-def physics_of(sim) -> tuple[float, int, float]:
-    return (sim.timestep, sim.substeps, sim.armature)
-
-
-def _physics_text(sim) -> str:
-    return f"1/{1 / sim.timestep:.0f} s x {sim.substeps}, armature {sim.armature:g}"
 
 
 class ExpertBank:
@@ -72,11 +63,10 @@ class ExpertBank:
     def check_physics(self, sim) -> None:
         """Experts label the student's states: each must have been trained on this physics."""
         for clip, theirs in self.sims.items():
-            ours = physics_of(sim)
-            if not all(math.isclose(a, b) for a, b in zip(ours, physics_of(theirs), strict=True)):
+            if not sim.same_physics(theirs):
                 raise UserError(
-                    f"the expert for '{clip}' was trained at {_physics_text(theirs)}, this "
-                    f"distillation runs at {_physics_text(sim)}: retrain the expert, or set "
+                    f"the expert for '{clip}' was trained at {theirs.physics_text()}, this "
+                    f"distillation runs at {sim.physics_text()}: retrain the expert, or set "
                     "env.sim.timestep/substeps/armature to its values"
                 )
 

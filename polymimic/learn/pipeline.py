@@ -466,8 +466,7 @@ def run_pipeline(
         }
 
     def ordered_rows() -> dict[str, list[dict]]:
-        out = {k: sorted(rows[k], key=lambda r: r["seed"]) for k in row_order if k in rows}
-        return out
+        return {k: sorted(rows[k], key=lambda r: r["seed"]) for k in row_order if k in rows}
 
     def add_row(job: Job) -> None:
         row_name, slug, curve, label = outputs[job.name]

@@ -169,9 +169,10 @@ def improves(ev: dict, best: dict | None) -> bool:
     """Higher robust success first (when both evaluations ran perturbed trials), then higher
     nominal success, then lower nominal gt_err."""
 
+    robust = "robust_success" in ev  # a best without it ranks below any robust figure
+
     def key(e: dict) -> tuple:
-        robust = e.get("robust_success", -1.0) if "robust_success" in ev else 0.0
-        return (robust, e["success"], -e["gt_err"])
+        return ((e.get("robust_success", -1.0),) if robust else ()) + (e["success"], -e["gt_err"])
 
     return best is None or key(ev) > key(best)
 

@@ -61,19 +61,30 @@ class MotionState:
     body_ang_vel: Tensor | None  # (..., 24, 3) world
     foot_contacts: Tensor  # (..., 4) bool, nearest frame (humanoid.FOOT_BODIES order)
 
+    @classmethod
+    def of(cls, qpos, qvel, body_pos, body_quat, body_lin_vel, body_ang_vel, foot_contacts):
+        """A state whose root and hinge fields are views of ``qpos`` and ``qvel``."""
+        return cls(
+            root_pos=qpos[..., :3],
+            root_quat=qpos[..., 3:7],
+            qpos=qpos,
+            qvel=qvel,
+            dof_pos=qpos[..., 7:],
+            dof_vel=None if qvel is None else qvel[..., 6:],
+            body_pos=body_pos,
+            body_quat=body_quat,
+            body_lin_vel=body_lin_vel,
+            body_ang_vel=body_ang_vel,
+            foot_contacts=foot_contacts,
+        )
+
 
 def _state_of(pose: Tensor, quat: Tensor, vel: Tensor | None, contacts: Tensor) -> MotionState:
     """The fields of blended frames (any equal leading shape): views of ``pose`` (..., 148),
     ``quat`` (..., 25, 4) and ``vel`` (..., 219; None: a state of poses alone)."""
-    qpos = pose[..., _QPOS]
-    qvel = None if vel is None else vel[..., _QVEL]
-    return MotionState(
-        root_pos=qpos[..., :3],
-        root_quat=qpos[..., 3:7],
-        qpos=qpos,
-        qvel=qvel,
-        dof_pos=qpos[..., 7:],
-        dof_vel=None if vel is None else qvel[..., 6:],
+    return MotionState.of(
+        qpos=pose[..., _QPOS],
+        qvel=None if vel is None else vel[..., _QVEL],
         body_pos=pose[..., _BODY_POS].unflatten(-1, (_NB, 3)),
         body_quat=quat[..., 1:, :],
         body_lin_vel=None if vel is None else vel[..., _BODY_LIN].unflatten(-1, (_NB, 3)),

@@ -55,6 +55,14 @@ class SimConfig(Config):
     def control_dt(self) -> float:
         return self.timestep * self.substeps
 
+    def same_physics(self, other: SimConfig) -> bool:
+        """Whether ``other`` simulates the same dynamics (rate and armature; threads aside)."""
+        mine, theirs = (self.timestep, self.armature), (other.timestep, other.armature)
+        return self.substeps == other.substeps and all(map(math.isclose, mine, theirs))
+
+    def physics_text(self) -> str:
+        return f"1/{1 / self.timestep:.0f} s x {self.substeps}, armature {self.armature:g}"
+
     def to_dict(self) -> dict:
         d = asdict(self)
         d["control_dt"] = self.control_dt
@@ -77,8 +85,8 @@ def sim_config_of(stored: dict | None, recorded: dict | None = None) -> SimConfi
     fields (older checkpoints store only the fields that differed from the defaults of their
     day) come from the checkpoint's recorded ``sim`` block and then from :data:`LEGACY_SIM`."""
     stored = dict(stored or {})
-    if not stored.keys() >= {f.name for f in fields(SimConfig)}:
-        known = {f.name for f in fields(SimConfig)}
+    known = {f.name for f in fields(SimConfig)}
+    if not stored.keys() >= known:
         recorded = {k: v for k, v in (recorded or {}).items() if k in known and k != "nthread"}
         stored = {**LEGACY_SIM, **recorded, **stored}
     return SimConfig.from_dict(stored)
