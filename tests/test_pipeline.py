@@ -2,6 +2,7 @@
 
 import csv
 import json
+import shutil
 
 import pytest
 
@@ -141,6 +142,13 @@ def test_smoke_pipeline_writes_table_and_plots(tmp_path, experts, capsys, monkey
     runs_before = sorted(p.stat().st_mtime_ns for p in (tmp_path / "runs").rglob("last.pt"))
     assert main(args) == 0
     assert sorted(p.stat().st_mtime_ns for p in (tmp_path / "runs").rglob("last.pt")) == runs_before
+    # and with the runs folder gone (a new machine, a fresh clone) it resumes from the released
+    # outputs alone: nothing is trained, the table is the same
+    shutil.rmtree(tmp_path / "runs")
+    before = json.loads((out / "table1.json").read_text())["rows"]
+    assert main(args) == 0
+    assert not list((tmp_path / "runs").rglob("last.pt"))
+    assert json.loads((out / "table1.json").read_text())["rows"] == before
 
 
 def test_pipeline_rejects_bad_ratio(tmp_path):

@@ -56,6 +56,12 @@ class PipelinePreset(Config):
     distill: DistillConfig = param(factory=DistillConfig)
     finetune: TrainConfig = param(factory=TrainConfig)
     scratch: TrainConfig = param(factory=TrainConfig)
+    long_scratch_samples: int = param(
+        0,
+        "a second baseline row, seed 0 only: the scratch run trained for this many samples "
+        "(0: none), to see whether direct PPO gets there at all given more",
+        ge=0,
+    )
 
     def check(self) -> None:
         self.clips = expand_clips(self.clips)  # a group of the dataset spec -> its clips
@@ -139,10 +145,13 @@ PIPELINE_PRESETS: dict[str, PipelinePreset] = {
                 "ppo": {"critic_warmup_iterations": 50, "actor_lr": 2e-5, "anchor_kl_coef": 1.0},
             },
         ),
+        # the baseline gets the env samples of the whole chain (experts ~6.7 M before their
+        # robust retraining, distillation ~1.8 M, fine-tune ~1.7 M), its second row three times
         scratch=merge(
             TRAIN_PRESETS["cpu"],
             {**_ROBUST, "max_minutes": 0, "max_samples": 11_000_000, "stop_on_success": False},
         ),
+        long_scratch_samples=33_000_000,
     ),
     "paper": _pipeline_preset(
         PAPER_CLIPS,
@@ -172,6 +181,26 @@ def release_run(run: Path, out_dir: Path, slug: str) -> Path:
         if (run / name).is_file():
             shutil.copyfile(run / name, logs / name)
     return ckpt
+
+
+ROW_FILE = "table1_row.json"  # a released run's Table 1 row, beside its logs
+
+
+def released_row(job: Job, out_dir: Path, slug: str, eval_trials: int) -> dict | None:
+    """The Table 1 row of a run released into ``out_dir`` by an earlier invocation, if it was
+    made with the job's configuration and evaluated with the same number of trials: so that a
+    pipeline resumes from its committed outputs alone (the runs folder may be gone)."""
+    logs, ckpt = out_dir / "runs" / slug, out_dir / "checkpoints" / f"{slug}.pt"
+    if not all(p.is_file() for p in (logs / ROW_FILE, logs / "config.json", ckpt)):
+        return None
+    stored = to_dict(from_dict(type(job.cfg), json.loads((logs / "config.json").read_text())))
+    if _comparable(stored) != _comparable(to_dict(job.cfg)):
+        raise UserError(
+            f"{logs}: this released run was made with a different configuration; remove it "
+            "(and its checkpoint) or choose another --out folder"
+        )
+    row = json.loads((logs / ROW_FILE).read_text())
+    return row if row.get("eval_trials", 0) == eval_trials else None
 
 
 def _expert_path(experts_dir: Path, clip: str) -> Path | None:
@@ -291,8 +320,12 @@ def plan_jobs(
     dagger_ratios: tuple[float, ...],
     seeds: int,
 ) -> list[Job]:
+    """The trainings in the order they start: every seed's chain (its fine-tunes after their
+    distillations), then the baselines, longest first. With two jobs at a time the chain's rows
+    land first and the baselines then run side by side (the long one beside the others)."""
     jobs: list[Job] = []
-    experts = {c: str(p) for c, p in expert_paths.items()}
+    # as Table 1 prints them, so that a run's config does not name the checkout's location
+    experts = {c: _display_path(p) for c, p in expert_paths.items()}
     for seed in range(seeds):
         tag = f"seed{seed}"
         distill_jobs = [
@@ -319,10 +352,17 @@ def plan_jobs(
                     after=dj.name,
                 )
             )
-        # the scratch baseline last: the chain's rows of a seed land first (it is the longest
-        # training and depends on nothing, so it then runs beside the next seed's chain)
+    if pp.long_scratch_samples:
+        long = merge(
+            pp.scratch,
+            {"clips": pp.clips, "seed": 0, "max_samples": pp.long_scratch_samples},
+        )
+        jobs.append(Job("scratch_long seed0", "scratch", long, runs_dir / "seed0" / "scratch_long"))
+    for seed in range(seeds):
         scratch = merge(pp.scratch, {"clips": pp.clips, "seed": seed})
-        jobs.append(Job(f"scratch {tag}", "scratch", scratch, runs_dir / tag / "scratch"))
+        jobs.append(
+            Job(f"scratch seed{seed}", "scratch", scratch, runs_dir / f"seed{seed}" / "scratch")
+        )
     return jobs
 
 
@@ -443,10 +483,16 @@ def run_pipeline(
             "Baseline: Direct PPO w/o BC", f"baseline_direct_ppo_{tag}", "stage3",
             f"Direct PPO ({tag})",
         )  # fmt: skip
+    if pp.long_scratch_samples:
+        outputs["scratch_long seed0"] = (
+            f"Baseline: Direct PPO w/o BC, {pp.long_scratch_samples / 1e6:g} M samples",
+            "baseline_direct_ppo_long_seed0", "stage3",
+            f"Direct PPO, {pp.long_scratch_samples / 1e6:g} M samples (seed0)",
+        )  # fmt: skip
     row_order = [f"Stage 1: Expert {c}" for c in pp.clips]
     names = list(dict.fromkeys(o[0] for o in outputs.values()))
     row_order += sorted(names, key=lambda n: ("Stage 2" not in n, "Stage 3" not in n))
-    finished: list[Job] = []
+    finished: list[dict] = []  # the rows of the trainings that have finished
 
     def info_now() -> dict:
         return {
@@ -457,10 +503,7 @@ def run_pipeline(
             "jobs": jobs,
             "eval_trials": pp.eval_trials,
             "wall_s": round(time.perf_counter() - t_start, 1),
-            "train_wall_s": round(
-                sum(json.loads((j.run / "summary.json").read_text())["wall_s"] for j in finished),
-                1,
-            ),
+            "train_wall_s": round(sum(r.get("train_wall_s") or 0 for r in finished), 1),
             "finished_trainings": len(finished),
             "planned_trainings": len(planned),
         }
@@ -468,26 +511,44 @@ def run_pipeline(
     def ordered_rows() -> dict[str, list[dict]]:
         return {k: sorted(rows[k], key=lambda r: r["seed"]) for k in row_order if k in rows}
 
-    def add_row(job: Job) -> None:
+    def add_row(job: Job, row: dict | None = None) -> None:
         row_name, slug, curve, label = outputs[job.name]
-        ckpt = release_run(job.run, out_dir, slug)  # the table is evaluated from the release copy
-        row = _eval_row(evaluate_checkpoint(ckpt, perturbed=perturbed))
-        summary = json.loads((job.run / "summary.json").read_text())
-        row.update(
-            seed=job.cfg.seed,
-            samples=summary.get("samples"),
-            train_wall_s=summary.get("wall_s"),
-            best_iteration=(summary.get("best") or {}).get("iteration"),
-        )
-        if job.kind == "finetune":  # stage 3 must help at the end of its budget, not only at best
-            last = evaluate_checkpoint(job.run / "checkpoints" / "last.pt", perturbed=perturbed)
-            row["end_of_budget"] = _eval_row(last) | {"iteration": last["iteration"]}
+        if row is None:  # a training that finished now: release it, evaluate the release copy
+            ckpt = release_run(job.run, out_dir, slug)
+            row = _eval_row(evaluate_checkpoint(ckpt, perturbed=perturbed))
+            summary = json.loads((job.run / "summary.json").read_text())
+            row.update(
+                seed=job.cfg.seed,
+                samples=summary.get("samples"),
+                train_wall_s=summary.get("wall_s"),
+                best_iteration=(summary.get("best") or {}).get("iteration"),
+                eval_trials=pp.eval_trials,
+            )
+            if job.kind == "finetune":  # stage 3 must help at the end of its budget, too
+                last = evaluate_checkpoint(job.run / "checkpoints" / "last.pt", perturbed=perturbed)
+                row["end_of_budget"] = _eval_row(last) | {"iteration": last["iteration"]}
+            (out_dir / "runs" / slug / ROW_FILE).write_text(json.dumps(row, indent=1))
         rows.setdefault(row_name, []).append(row)
         curves.setdefault(curve, {})[label] = out_dir / "runs" / slug
-        finished.append(job)
+        finished.append(row)
         write_table(ordered_rows(), out_dir, info_now())
 
-    _run_jobs(planned, jobs, show_progress, threads, on_done=add_row)
+    # runs released by an earlier invocation are reused from out_dir, and their fine-tunes
+    # start from the released student
+    to_run = []
+    for job in planned:
+        row_name, slug, _, _ = outputs[job.name]
+        if (job.run / "summary.json").is_file():
+            to_run.append(job)  # the run folder is the truth where it exists
+        elif (row := released_row(job, out_dir, slug, pp.eval_trials)) is not None:
+            print(f"[pipeline] {job.name}: released in {out_dir}, reused", flush=True)
+            add_row(job, row)
+            for later in planned:
+                if later.after == job.name and not (later.run / "summary.json").is_file():
+                    later.init, later.after = out_dir / "checkpoints" / f"{slug}.pt", None
+        else:
+            to_run.append(job)
+    _run_jobs(to_run, jobs, show_progress, threads, on_done=add_row)
     rows = ordered_rows()
     info = info_now()
     paths = write_table(rows, out_dir, info)
