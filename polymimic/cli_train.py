@@ -220,6 +220,15 @@ def _cmd_demo(args) -> None:
     else:
         name, ckpt = demo_policy()
         print(f"Table 1's best unified policy: {name} ({ckpt})")
+        robust = ckpt.parent / ckpt.stem / "eval_robust.json"  # scripts/release_unified.sh
+        if robust.is_file():
+            r = json.loads(robust.read_text())
+            pe = r["perturbed_eval"]
+            print(
+                f"its robust success: {r['robust_success']:.2f} over {pe['trials']} perturbed "
+                f"trials per clip (trial seed {pe['seed']}; `polymimic eval --trials "
+                f"{pe['trials']} --trial-seed {pe['seed']}` reproduces it)"
+            )
     if not ckpt.is_file():
         raise UserError(f"{ckpt}: no unified policy there (train one: `polymimic pipeline`)")
     t0 = time.perf_counter()

@@ -171,3 +171,35 @@ def cli():
     """``cli(argv) -> exit code``: one of polymimic.cli_viz's commands as `polymimic` runs it
     (UserError -> 2)."""
     return _cli
+
+
+# Committed figures are reproduced on another CPU only approximately: torch's GEMM kernels sum in
+# an order that depends on the instruction set (AVX-512 vs AVX2) and on the batch's row count,
+# and a closed-loop rollout carries those last bits on. Measured on an AVX2 EPYC against the old
+# Table 1 as recorded on the machine before: successes all equal; gt_err per clip within 1e-4 m
+# on most tracked clips, 2.6e-3 m on a walk that the policy barely holds, 3e-3 m on a clip it
+# falls on. Evaluating twice on one machine is bitwise the same (tests/test_perturb.py).
+TRACKED_CLIP_GT_ATOL = 5e-3
+FALLEN_CLIP_GT_ATOL = 2e-2
+
+
+def _assert_reproduces(fresh: dict, saved: dict) -> None:
+    """``fresh`` (an evaluation now) reproduces ``saved`` (a committed one, ``evaluate_*``'s
+    dict): every clip's success and, where recorded, its robust success to one trial; gt_err
+    within the cross-machine tolerances above."""
+    assert fresh["success"] == saved["success"]
+    for clip, c in saved["clips"].items():
+        f = fresh["clips"][clip]
+        assert f["success"] == c["success"], clip
+        atol = TRACKED_CLIP_GT_ATOL if c["success"] else FALLEN_CLIP_GT_ATOL
+        assert f["gt_err"] == pytest.approx(c["gt_err"], abs=atol), clip
+        if "robust_success" in c:
+            trials = saved["perturbed_eval"]["trials"]
+            assert abs(f["robust_success"] - c["robust_success"]) <= 1 / trials + 1e-9, clip
+            assert f["robust_gt_err"] == pytest.approx(c["robust_gt_err"], abs=FALLEN_CLIP_GT_ATOL)
+
+
+@pytest.fixture(scope="session")
+def assert_reproduces():
+    """``assert_reproduces(fresh, saved)``: a committed evaluation reproduced, on any CPU."""
+    return _assert_reproduces

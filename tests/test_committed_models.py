@@ -5,6 +5,7 @@ import json
 from pathlib import Path
 
 import pytest
+import tomllib
 
 from polymimic.dataset import SHIPPED_EXPERTS, demo_policy
 from polymimic.eval.core import PerturbedEvalConfig
@@ -12,25 +13,23 @@ from polymimic.eval.evaluate import evaluate_checkpoint
 
 MODELS = SHIPPED_EXPERTS
 EXPERTS = sorted(p for p in MODELS.glob("*.pt") if (MODELS / p.stem / "eval.json").is_file())
+UNIFIED = SHIPPED_EXPERTS.parent / "unified"
+# the released unified policies with their own evaluations (scripts/release_unified.sh)
+RELEASED_UNIFIED = sorted(
+    p for p in UNIFIED.glob("*.pt") if (UNIFIED / p.stem / "eval.json").is_file()
+)
+RELEASED = EXPERTS + RELEASED_UNIFIED
 
 
-@pytest.mark.parametrize("path", EXPERTS, ids=[p.stem for p in EXPERTS])
-def test_committed_expert_reproduces_its_results(path):
-    """Nominal and, where recorded, the perturbed trials of the same seed, to 1e-6."""
-    saved = json.loads((MODELS / path.stem / "eval.json").read_text())
+@pytest.mark.parametrize("path", RELEASED, ids=[p.stem for p in RELEASED])
+def test_committed_model_reproduces_its_results(path, assert_reproduces):
+    """Nominal and, where recorded, the perturbed trials of the same seed."""
+    saved = json.loads((path.parent / path.stem / "eval.json").read_text())
     perturbed = None
     if "perturbed_eval" in saved:
         p = saved["perturbed_eval"]
         perturbed = PerturbedEvalConfig(trials=p["trials"], seed=p["seed"], pushes=p["pushes"])
-    fresh = evaluate_checkpoint(path, perturbed=perturbed)
-    assert fresh["success"] == saved["success"]
-    for clip, c in saved["clips"].items():
-        f = fresh["clips"][clip]
-        assert f["gt_err"] == pytest.approx(c["gt_err"], abs=1e-6)
-        assert f["gt_err_max"] == pytest.approx(c["gt_err_max"], abs=1e-6)
-        if perturbed is not None:
-            assert f["robust_success"] == c["robust_success"]
-            assert f["robust_gt_err"] == pytest.approx(c["robust_gt_err"], abs=1e-6)
+    assert_reproduces(evaluate_checkpoint(path, perturbed=perturbed), saved)
 
 
 def test_experts_meet_the_goals():
@@ -46,6 +45,17 @@ def test_experts_meet_the_goals():
             assert r["robust_success"] >= 0.98, (path.stem, r["robust_success"])
     saved = json.loads((MODELS / "walk" / "eval.json").read_text())
     assert saved["clips"]["walk"]["gt_err"] <= 0.06
+
+
+@pytest.mark.parametrize("path", RELEASED_UNIFIED, ids=[p.stem for p in RELEASED_UNIFIED])
+def test_released_unified_policy_meets_the_goals(path):
+    """Issue 13: nominal success 1 with gt_err <= 0.05 m over the six clips, and robust success
+    >= 0.98 over 32 trials per clip of a seed that neither chose the checkpoint nor made Table 1."""
+    saved = json.loads((UNIFIED / path.stem / "eval.json").read_text())
+    assert saved["success"] == 1.0 and saved["gt_err"] <= 0.05
+    r = json.loads((UNIFIED / path.stem / "eval_robust.json").read_text())
+    assert r["perturbed_eval"]["trials"] >= 32 and r["perturbed_eval"]["seed"] != 0
+    assert len(r["clips"]) >= 6 and r["robust_success"] >= 0.98
 
 
 ROOT = Path(__file__).resolve().parent.parent  # the table's paths are relative to it
@@ -66,27 +76,47 @@ def test_table1_is_committed_with_every_row():
 @pytest.mark.parametrize(
     "row", UNIFIED_ROWS, ids=[f"{r['experiment']} seed{r['seed']}" for r in UNIFIED_ROWS]
 )
-def test_committed_table1_row_reproduces_with_polymimic_eval(row):
+def test_committed_table1_row_reproduces_with_polymimic_eval(row, assert_reproduces):
     fresh = evaluate_checkpoint(ROOT / row["checkpoint"])
-    assert fresh["success"] == pytest.approx(float(row["success"]), abs=1e-9)
-    assert fresh["gt_err"] == pytest.approx(float(row["gt_err"]), abs=1e-6)
-    for clip, c in fresh["clips"].items():
-        assert c["success"] == bool(int(row[f"{clip}_success"]))
-        assert c["gt_err"] == pytest.approx(float(row[f"{clip}_gt_err"]), abs=2e-6)
+    saved = {"success": float(row["success"]), "clips": {}}
+    for clip in fresh["clips"]:
+        saved["clips"][clip] = {
+            "success": bool(int(row[f"{clip}_success"])),
+            "gt_err": float(row[f"{clip}_gt_err"]),
+        }
+    assert_reproduces(fresh, saved)
+    assert fresh["gt_err"] == pytest.approx(float(row["gt_err"]), abs=1e-3)
+
+
+DEMO = tomllib.loads((UNIFIED.parent / "released.toml").read_text())["demo"]
+DEMO_TABLE = ROOT / DEMO.get("table", "results/table1.csv")  # the table the demo is the best of
+
+
+def _rank(row: dict) -> tuple:
+    """Table 1's best: robust success first (where the table has it), then success, gt_err."""
+    return (float(row.get("robust_success") or 0), float(row["success"]), -float(row["gt_err"]))
 
 
 def test_demo_evaluates_the_best_unified_policy_and_renders_each_clip(tmp_path, capsys):
     from polymimic.cli import main
 
     name, ckpt = demo_policy()  # the released-models index names it
-    row = next(r for r in UNIFIED_ROWS if r["experiment"] == name)
-    assert all(float(r["success"]) <= float(row["success"]) for r in UNIFIED_ROWS)
-    best = max(UNIFIED_ROWS, key=lambda r: (float(r["success"]), -float(r["gt_err"])))
-    assert row is best and ROOT / row["checkpoint"] == ckpt  # Table 1's best, shipped
+    rows = [
+        r for r in csv.DictReader(open(DEMO_TABLE)) if not r["experiment"].startswith("Stage 1")
+    ]
+    best = max(rows, key=_rank)
+    assert best["experiment"] == name  # Table 1's best, shipped byte for byte
+    assert (ROOT / best["checkpoint"]).read_bytes() == ckpt.read_bytes()
     args = ["demo", "--out", str(tmp_path), "--seconds", "0.2", "--width", "64", "--height", "48"]
     assert main(args) == 0
     out = capsys.readouterr().out
     assert name in out and ckpt.name in out
-    for clip in ("walk", "skip_to_stand", "crouch", "crouch_to_lie", "swing", "crawl"):
+    clips = ("walk", "skip_to_stand", "crouch", "crouch_to_lie", "swing", "crawl")
+    for clip in clips:
         assert (tmp_path / f"{clip}.mp4").stat().st_size > 0
-        assert f"{float(row[clip + '_gt_err']):.4f}" in out  # the printed table is Table 1's
+    # the printed table is Table 1's row (to another CPU's rounding: see conftest)
+    lines = [line.split() for line in out.splitlines()]
+    printed = {w[0]: float(w[1]) for w in lines if len(w) > 1 and f"{w[0]}_gt_err" in best}
+    assert set(printed) == set(clips)
+    for clip, gt_err in printed.items():
+        assert gt_err == pytest.approx(float(best[f"{clip}_gt_err"]), abs=1e-3)

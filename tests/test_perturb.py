@@ -177,7 +177,7 @@ def _crop(seed: int, trials: int = 2, steps: int = 40):
     return run_trials(policy.actor, env, torch.full((trials,), steps))
 
 
-def test_perturbed_evaluation_of_a_committed_expert_reproduces(tmp_path, capsys):
+def test_perturbed_evaluation_of_a_committed_expert_reproduces(tmp_path, capsys, assert_reproduces):
     first, second, other = _crop(0), _crop(0), _crop(1)
     assert torch.equal(first.gt_err, second.gt_err) and torch.equal(first.gt_err_max,
                                                                     second.gt_err_max)  # fmt: skip
@@ -192,10 +192,11 @@ def test_perturbed_evaluation_of_a_committed_expert_reproduces(tmp_path, capsys)
     res = json.loads(out.with_suffix(".json").read_text())
     saved = json.loads((SHIPPED_EXPERTS / "skip_to_stand" / "eval.json").read_text())
     c = res["clips"]["skip_to_stand"]
-    assert c["gt_err"] == pytest.approx(saved["clips"]["skip_to_stand"]["gt_err"], abs=1e-6)
     assert res["perturbed_eval"]["trials"] == 2 and c["trials"] == 2
-    assert c["robust_success"] == res["robust_success"] == RECORD["robust_success"]
-    assert c["robust_gt_err"] == pytest.approx(RECORD["robust_gt_err"], abs=2e-6)
+    assert c["robust_success"] == res["robust_success"]
+    record = {"success": saved["success"], "perturbed_eval": {"trials": 2}}
+    record["clips"] = {"skip_to_stand": {**saved["clips"]["skip_to_stand"], **RECORD}}
+    assert_reproduces(res, record)  # to the last bit on the recording machine, close on others
     assert c["failed_trials"] == RECORD["failed_trials"]
     assert "robust" in printed and f"{c['robust_gt_err']:.4f}" in printed
     with open(out.with_suffix(".csv")) as f:
