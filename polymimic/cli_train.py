@@ -178,11 +178,11 @@ def _cmd_train_distill(args) -> None:
 
 
 def _cmd_pipeline(args) -> None:
-    from polymimic.learn.pipeline import PAPER_RATIOS, run_pipeline
+    from polymimic.learn.pipeline import run_pipeline
 
     remove_stale_tmp(check_output_dir(args.out, "--out"))  # Table 1's folder: the pipeline's
     check_output_dir(args.runs, "--runs")  # (each run cleans its own folder)
-    ratios = PAPER_RATIOS
+    ratios = None  # the preset's
     if args.dagger_ratios:
         try:
             ratios = tuple(float(x) for x in args.dagger_ratios.split(","))
@@ -194,7 +194,7 @@ def _cmd_pipeline(args) -> None:
         preset=args.preset,
         out_dir=args.out,
         runs_dir=args.runs,
-        experts_dir=args.experts_dir,
+        experts_dir=tuple(args.experts_dir),
         dagger_ratios=ratios,
         seeds=args.seeds,
         jobs=args.jobs,
@@ -349,13 +349,23 @@ def add_commands(sub) -> None:
     td.set_defaults(func=_cmd_train_distill)
 
     pl = sub.add_parser("pipeline", help="stages 1-3 and the baseline, then Table 1")
-    pl.add_argument("--preset", default="robust", help="robust (default) | cpu | paper | smoke")
+    pl.add_argument(
+        "--preset",
+        default="robust",
+        help="robust (default) | cpu | paper | smoke | accad31 | accad31_leave_out",
+    )
     pl.add_argument("--seeds", type=int, default=1)
-    pl.add_argument("--dagger-ratios", help="comma-separated, e.g. 0,0.25,0.5,0.75,1")
+    pl.add_argument(
+        "--dagger-ratios", help="comma-separated, e.g. 0,0.25,0.5,0.75,1 (default: the preset's)"
+    )
     pl.add_argument("--out", default="results", help="Table 1's folder (default: ./results)")
     pl.add_argument("--runs", default="runs/pipeline")
     pl.add_argument(
-        "--experts-dir", default=str(SHIPPED_EXPERTS), help="default: the shipped experts"
+        "--experts-dir",
+        nargs="+",
+        default=[str(SHIPPED_EXPERTS)],
+        help="folders of <clip>.pt experts, searched in order, then OUT/experts (default: the "
+        "shipped experts); a clip with none gets its expert trained",
     )
     pl.add_argument(
         "--jobs",

@@ -239,3 +239,63 @@ def test_finetune_best_counts_only_policies_that_ppo_has_updated(tmp_path, exper
     t = PPOTrainer(cfg, tmp_path / "b", init_checkpoint=init, kind="finetune", show_progress=False)
     assert t.train()["best"]["iteration"] == 2
     assert (tmp_path / "b" / "checkpoints" / "best.pt").is_file()
+
+
+def test_pipeline_trains_a_missing_expert_from_a_warm_start_and_scores_held_out_clips(
+    tmp_path, experts
+):
+    """The ACCAD-31 path at smoke size: an expert trained (warm-started) as a job, released
+    into OUT/experts; a held-out clip evaluated zero-shot for every unified row; no baseline;
+    and a second invocation without the runs folder trains nothing."""
+    empty = tmp_path / "no_experts"
+    empty.mkdir()
+    out, runs = tmp_path / "results", tmp_path / "runs"
+    args = [
+        "pipeline", "--preset", "smoke", "--out", str(out), "--runs", str(runs),
+        "--experts-dir", str(empty),
+        "--set", "clips=walk", "--set", "held_out=swing", "--set", "baseline=false",
+        "--set", "dagger_ratios=0.5", "--set", f"expert_init={experts['walk']}",
+    ]  # fmt: skip
+    assert main(args) == 0
+    assert (out / "experts" / "walk.pt").is_file() and (out / "experts" / "walk").is_dir()
+    from polymimic.policy.checkpoint import load_checkpoint
+
+    assert load_checkpoint(runs / "experts" / "walk" / "checkpoints" / "last.pt")[
+        "init_checkpoint"
+    ] == str(experts["walk"])
+    data = json.loads((out / "table1.json").read_text())
+    assert list(data["rows"]) == [
+        "Stage 1: Expert walk",
+        "Stage 2: BC 50%, DAgger 50%",
+        "Stage 3: BC 50%, DAgger 50% + PPO",
+    ]
+    assert data["info"]["planned_trainings"] == 3 and data["info"]["held_out"] == ["swing"]
+    student = data["rows"]["Stage 2: BC 50%, DAgger 50%"][0]
+    assert list(student["held_out"]["clips"]) == ["swing"] and list(student["clips"]) == ["walk"]
+    assert "Held-out clips, zero-shot" in (out / "table1.md").read_text()
+    distill_cfg = json.loads(
+        (out / "runs" / "stage2_bc50_dagger50_seed0" / "config.json").read_text()
+    )
+    assert distill_cfg["experts"] == {"walk": str(out / "experts" / "walk.pt")}
+    shutil.rmtree(runs)
+    assert main(args) == 0
+    assert not list(runs.rglob("last.pt"))
+    assert json.loads((out / "table1.json").read_text())["rows"] == data["rows"]
+
+
+def test_a_table_of_many_clips_puts_the_clips_in_rows():
+    from polymimic.learn.pipeline import write_table
+
+    clips = [f"c{i}" for i in range(9)]
+    row = {"success": 1.0, "gt_err": 0.05, "seed": 0, "clips": {c: (True, 0.05) for c in clips}}
+    row["held_out"] = {"success": 0.0, "gt_err": 0.7, "clips": {"h": (False, 0.7)}}
+    info = {"preset": "p", "clips": clips, "held_out": ["h"], "seeds": 1, "jobs": 1, "wall_s": 1,
+            "train_wall_s": 1}  # fmt: skip
+    import tempfile
+    from pathlib import Path
+
+    with tempfile.TemporaryDirectory() as d:
+        write_table({"Stage 2: BC w/o DAgger": [row]}, Path(d), info)
+        md = (Path(d) / "table1.md").read_text()
+    assert "| c8 |  | 1.00 (0.050) |" in md and "| h |  | 0.00 (0.700) |" in md
+    assert "| Stage 2: BC w/o DAgger | 1.0000 | 0.0500 | 0.0000 |" in md

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from polymimic.configs import Config, apply_overrides, from_dict, merge, param, to_dict
-from polymimic.dataset import PAPER_CLIPS, SHIPPED_EXPERTS, expand_clips
+from polymimic.dataset import PAPER_CLIPS, SHIPPED_EXPERTS, expand_clips, resolve_checkpoint
 from polymimic.errors import UserError
 from polymimic.eval.core import PerturbedEvalConfig
 from polymimic.eval.evaluate import evaluate_checkpoint
@@ -29,6 +29,7 @@ from polymimic.learn.config import DISTILL_PRESETS, TRAIN_PRESETS, DistillConfig
 from polymimic.learn.distill import DistillTrainer
 from polymimic.learn.train import PPOTrainer
 from polymimic.policy.checkpoint import slim_checkpoint
+from polymimic.policy.loader import load_policy
 from polymimic.utils import atomic_write
 
 PAPER_RATIOS = (0.0, 0.25, 0.75)  # BC only; 75% BC + 25% DAgger; 25% BC + 75% DAgger
@@ -48,13 +49,23 @@ class PipelinePreset(Config):
     (set in each preset), so that every row of Table 1 is the same policy class.
     """
 
-    clips: tuple[str, ...] = param(PAPER_CLIPS, "the clips of Table 1")
+    clips: tuple[str, ...] = param(PAPER_CLIPS, "the clips of Table 1 (or a group of them)")
+    held_out: tuple[str, ...] = param(
+        (), "clips no training sees: every unified policy is also evaluated on them, zero-shot"
+    )
+    dagger_ratios: tuple[float, ...] = param(
+        PAPER_RATIOS, "one distillation, and its fine-tune, per DAgger ratio"
+    )
     eval_trials: int = param(
         0, "Table 1's perturbed trials per clip (0: the paper's nominal rollout only)", ge=0
     )
     expert: TrainConfig = param(factory=TrainConfig)
+    expert_init: str = param(
+        "", "the checkpoint or released model each missing expert starts from ('': random)"
+    )
     distill: DistillConfig = param(factory=DistillConfig)
     finetune: TrainConfig = param(factory=TrainConfig)
+    baseline: bool = param(True, "train the direct-PPO baseline row(s)")
     scratch: TrainConfig = param(factory=TrainConfig)
     long_scratch_samples: int = param(
         0,
@@ -65,6 +76,14 @@ class PipelinePreset(Config):
 
     def check(self) -> None:
         self.clips = expand_clips(self.clips)  # a group of the dataset spec -> its clips
+        self.held_out = expand_clips(self.held_out) if self.held_out else ()
+        if both := sorted(set(self.clips) & set(self.held_out)):
+            raise UserError(f"held_out clips are also training clips: {', '.join(both)}")
+        for r in self.dagger_ratios:
+            if not 0.0 <= r <= 1.0:
+                raise UserError(f"DAgger ratio must be in [0, 1], got {r}")
+        if not self.dagger_ratios:
+            raise UserError("dagger_ratios: at least one ratio")
 
 
 def _pipeline_preset(clips, expert, distill, ppo, finetune: dict, scratch: dict) -> PipelinePreset:
@@ -163,6 +182,30 @@ PIPELINE_PRESETS: dict[str, PipelinePreset] = {
     ),
 }
 
+# issue 14: the robust recipe on all 31 shipped ACCAD takes. Each missing expert is warm-started
+# from the shipped robust unified policy (its observation normaliser frozen, a fresh critic fitted
+# alone first, as the robust experts were from theirs) and stops once it tracks under
+# perturbation; one distillation (75 % BC, 25 % DAgger: the best variant of Table 1) and its
+# fine-tune, with budgets scaled for the larger clip set; no baseline.
+_ACCAD31 = {
+    "clips": ("accad31",),
+    "dagger_ratios": (0.25,),
+    "expert": {
+        "max_minutes": 20.0,
+        "freeze_actor_normalizer": True,
+        "ppo": {"critic_warmup_iterations": 20},
+    },
+    "expert_init": "robust_stage3_bc75_dagger25_ppo_seed0",
+    "distill": {"max_minutes": 40.0},
+    "finetune": {"max_minutes": 30.0},
+    "baseline": False,
+}
+PIPELINE_PRESETS["accad31"] = merge(PIPELINE_PRESETS["robust"], _ACCAD31)
+# the leave-out test: the same on the training split, the held-out takes evaluated zero-shot
+PIPELINE_PRESETS["accad31_leave_out"] = merge(
+    PIPELINE_PRESETS["accad31"], {"clips": ("accad31_train",), "held_out": ("accad31_held_out",)}
+)
+
 
 def variant_slug(ratio: float) -> str:
     if ratio == 0.0:
@@ -170,12 +213,21 @@ def variant_slug(ratio: float) -> str:
     return f"bc{round(100 * (1 - ratio))}_dagger{round(100 * ratio)}"
 
 
-def release_run(run: Path, out_dir: Path, slug: str) -> Path:
-    """A run's best policy as a small checkpoint ``out_dir/checkpoints/<slug>.pt`` and its logs
-    in ``out_dir/runs/<slug>/``: what Table 1 is evaluated from and its plots are drawn from."""
+def release_paths(out_dir: Path, slug: str, kind: str) -> tuple[Path, Path]:
+    """Where a run's release copy and its logs go: ``experts/<clip>.pt`` and ``experts/<clip>/``
+    for an expert (the shipped experts' layout, so that ``--experts-dir`` takes the folder),
+    ``checkpoints/<slug>.pt`` and ``runs/<slug>/`` for a unified policy."""
+    if kind == "expert":
+        return out_dir / "experts" / f"{slug}.pt", out_dir / "experts" / slug
+    return out_dir / "checkpoints" / f"{slug}.pt", out_dir / "runs" / slug
 
-    ckpt = slim_checkpoint(run / "checkpoints" / "best.pt", out_dir / "checkpoints" / f"{slug}.pt")
-    logs = out_dir / "runs" / slug
+
+def release_run(run: Path, out_dir: Path, slug: str, kind: str = "unified") -> Path:
+    """A run's best policy as a small checkpoint and its logs beside it (``release_paths``):
+    what Table 1 is evaluated from and its plots are drawn from."""
+
+    ckpt, logs = release_paths(out_dir, slug, kind)
+    ckpt = slim_checkpoint(run / "checkpoints" / "best.pt", ckpt)
     logs.mkdir(parents=True, exist_ok=True)
     for name in ("metrics.csv", "summary.json", "config.json", "eval_best.json"):
         if (run / name).is_file():
@@ -190,7 +242,7 @@ def released_row(job: Job, out_dir: Path, slug: str, eval_trials: int) -> dict |
     """The Table 1 row of a run released into ``out_dir`` by an earlier invocation, if it was
     made with the job's configuration and evaluated with the same number of trials: so that a
     pipeline resumes from its committed outputs alone (the runs folder may be gone)."""
-    logs, ckpt = out_dir / "runs" / slug, out_dir / "checkpoints" / f"{slug}.pt"
+    ckpt, logs = release_paths(out_dir, slug, job.kind)
     if not all(p.is_file() for p in (logs / ROW_FILE, logs / "config.json", ckpt)):
         return None
     stored = to_dict(from_dict(type(job.cfg), json.loads((logs / "config.json").read_text())))
@@ -266,11 +318,11 @@ class Job:
     """One training of the pipeline: a distillation, a fine-tune or the scratch baseline."""
 
     name: str
-    kind: str  # "distill" | "finetune" | "scratch"
+    kind: str  # "expert" | "distill" | "finetune" | "scratch"
     cfg: object  # DistillConfig or TrainConfig
     run: Path
-    init: Path | None = None  # finetune: the student checkpoint
-    after: str | None = None  # the job that must finish first
+    init: Path | None = None  # finetune: the student checkpoint; expert: its warm start
+    after: tuple[str, ...] = ()  # the jobs that must finish first
 
 
 def _apply_threads(job: Job, threads: int) -> None:
@@ -317,13 +369,15 @@ def plan_jobs(
     pp: PipelinePreset,
     expert_paths: dict[str, Path],
     runs_dir: Path,
-    dagger_ratios: tuple[float, ...],
     seeds: int,
+    expert_jobs: tuple[Job, ...] = (),
 ) -> list[Job]:
-    """The trainings in the order they start: every seed's chain (its fine-tunes after their
-    distillations), then the baselines, longest first. With two jobs at a time the chain's rows
-    land first and the baselines then run side by side (the long one beside the others)."""
-    jobs: list[Job] = []
+    """The trainings in the order they start: the missing experts, every seed's chain (its
+    distillations after the experts, its fine-tunes after their distillations), then the
+    baselines, longest first. With two jobs at a time the chain's rows land first and the
+    baselines then run side by side (the long one beside the others)."""
+    jobs: list[Job] = list(expert_jobs)
+    experts_done = tuple(j.name for j in expert_jobs)
     # as Table 1 prints them, so that a run's config does not name the checkout's location
     experts = {c: _display_path(p) for c, p in expert_paths.items()}
     for seed in range(seeds):
@@ -337,11 +391,12 @@ def plan_jobs(
                     {"clips": pp.clips, "experts": experts, "dagger_ratio": ratio, "seed": seed},
                 ),
                 runs_dir / tag / f"distill_r{ratio:g}",
+                after=experts_done,
             )
-            for ratio in dagger_ratios
+            for ratio in pp.dagger_ratios
         ]
         jobs += distill_jobs
-        for ratio, dj in zip(dagger_ratios, distill_jobs, strict=True):
+        for ratio, dj in zip(pp.dagger_ratios, distill_jobs, strict=True):
             jobs.append(
                 Job(
                     f"finetune_r{ratio:g} {tag}",
@@ -349,13 +404,14 @@ def plan_jobs(
                     merge(pp.finetune, {"clips": pp.clips, "seed": seed}),
                     runs_dir / tag / f"finetune_r{ratio:g}",
                     init=dj.run / "checkpoints" / "best.pt",
-                    after=dj.name,
+                    after=(dj.name,),
                 )
             )
+    if not pp.baseline:
+        return jobs
     if pp.long_scratch_samples:
         long = merge(
-            pp.scratch,
-            {"clips": pp.clips, "seed": 0, "max_samples": pp.long_scratch_samples},
+            pp.scratch, {"clips": pp.clips, "seed": 0, "max_samples": pp.long_scratch_samples}
         )
         jobs.append(Job("scratch_long seed0", "scratch", long, runs_dir / "seed0" / "scratch_long"))
     for seed in range(seeds):
@@ -387,7 +443,7 @@ def _run_jobs(
     ctx = multiprocessing.get_context("spawn")
     with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
         while pending or running:
-            for job in [j for j in pending if j.after is None or j.after in finished]:
+            for job in [j for j in pending if all(a in finished for a in j.after)]:
                 if len(running) >= workers:
                     break
                 pending.remove(job)
@@ -416,8 +472,8 @@ def run_pipeline(
     preset: str = "robust",
     out_dir: str | Path = "results",
     runs_dir: str | Path = "runs/pipeline",
-    experts_dir: str | Path = SHIPPED_EXPERTS,
-    dagger_ratios: tuple[float, ...] = PAPER_RATIOS,
+    experts_dir: str | Path | tuple = SHIPPED_EXPERTS,
+    dagger_ratios: tuple[float, ...] | None = None,
     seeds: int = 1,
     show_progress: bool = True,
     jobs: int = 1,
@@ -426,48 +482,75 @@ def run_pipeline(
 ) -> dict:
     """The whole chain. Runs that finished are reused and partial ones resumed, so an
     interrupted pipeline continues where it stopped; ``jobs`` trains that many at once.
-    ``overrides``: ``FIELD=VALUE`` of the preset's :class:`PipelinePreset`, e.g.
+    ``experts_dir``: one folder or several, searched in order (then ``out_dir/experts``) for
+    ``<clip>.pt``; a clip without one gets its expert trained. ``dagger_ratios`` replaces the
+    preset's. ``overrides``: ``FIELD=VALUE`` of the preset's :class:`PipelinePreset`, e.g.
     ``distill.lr=1e-4`` or ``finetune.ppo.actor_lr=1e-5``."""
 
     if preset not in PIPELINE_PRESETS:
         raise UserError(
             f"unknown pipeline preset '{preset}' (choose from {list(PIPELINE_PRESETS)})"
         )
-    for r in dagger_ratios:
-        if not 0.0 <= r <= 1.0:
-            raise UserError(f"DAgger ratio must be in [0, 1], got {r}")
     if seeds < 1:
         raise UserError(f"--seeds must be >= 1, got {seeds}")
     if jobs < 1:
         raise UserError(f"--jobs must be >= 1, got {jobs}")
-    pp = apply_overrides(PIPELINE_PRESETS[preset], overrides)
-    out_dir, runs_dir, experts_dir = Path(out_dir), Path(runs_dir), Path(experts_dir)
+    pp = PIPELINE_PRESETS[preset]
+    if dagger_ratios is not None:
+        pp = merge(pp, {"dagger_ratios": tuple(dagger_ratios)})
+    pp = apply_overrides(pp, overrides)
+    out_dir, runs_dir = Path(out_dir), Path(runs_dir)
+    search = [
+        Path(d) for d in (experts_dir if isinstance(experts_dir, tuple | list) else [experts_dir])
+    ]
+    search.append(out_dir / "experts")  # the experts this pipeline trained and released
     t_start = time.perf_counter()
     perturbed = PerturbedEvalConfig(trials=pp.eval_trials) if pp.eval_trials else None
     rows: dict[str, list[dict]] = {}
     curves: dict[str, dict[str, Path]] = {}
 
-    # Stage 1: experts (reuse any that exist)
+    def evaluate_row(ckpt: Path, clips=None) -> dict:
+        row = _eval_row(evaluate_checkpoint(ckpt, clips=clips, perturbed=perturbed))
+        if pp.held_out:  # zero-shot: clips no training of the chain has seen
+            row["held_out"] = _eval_row(
+                evaluate_checkpoint(ckpt, clips=list(pp.held_out), perturbed=perturbed)
+            )
+        return row
+
+    # Stage 1: the experts that exist are evaluated, the missing ones become jobs
     expert_paths: dict[str, Path] = {}
+    expert_jobs: list[Job] = []
+    init = None
     for clip in pp.clips:
-        path = _expert_path(experts_dir, clip) or _expert_path(runs_dir / "experts", clip)
+        path = next((p for d in search if (p := _expert_path(d, clip)) is not None), None)
         if path is None:
+            if pp.expert_init and init is None:
+                init = resolve_checkpoint(pp.expert_init)
+                load_policy(init)  # a bad warm start fails here, not in every job
             cfg = merge(pp.expert, {"clips": (clip,)})
-            run = runs_dir / "experts" / clip
-            PPOTrainer(cfg, run, kind="expert", show_progress=show_progress).train()
-            path = run / "checkpoints" / "best.pt"
+            expert_jobs.append(
+                Job(f"expert {clip}", "expert", cfg, runs_dir / "experts" / clip, init)
+            )
+            path = release_paths(out_dir, clip, "expert")[0]  # its release copy, once trained
+        else:  # a released expert of this pipeline keeps its row; any other is evaluated
+            saved = path.parent / path.stem / ROW_FILE
+            row = json.loads(saved.read_text()) if saved.is_file() else None
+            if row is None or row.get("eval_trials", 0) != pp.eval_trials:
+                results = evaluate_checkpoint(path, clips=[clip], perturbed=perturbed)
+                row = {**_eval_row(results), "samples": results["samples"], "seed": 0}
+                row["best_iteration"] = results["iteration"]
+            rows.setdefault(f"Stage 1: Expert {clip}", []).append(row)
         expert_paths[clip] = path
-        results = evaluate_checkpoint(path, clips=[clip], perturbed=perturbed)
-        row = {**_eval_row(results), "samples": results["samples"], "seed": 0}
-        row["best_iteration"] = results["iteration"]
-        rows.setdefault(f"Stage 1: Expert {clip}", []).append(row)
 
     # Stages 2 and 3 and the baseline; each row lands in Table 1 as soon as its training ends
-    planned = plan_jobs(pp, expert_paths, runs_dir, dagger_ratios, seeds)
+    planned = plan_jobs(pp, expert_paths, runs_dir, seeds, tuple(expert_jobs))
     outputs = {}  # job name -> (row name, release slug, plot, curve label)
+    for job in expert_jobs:
+        clip = job.cfg.clips[0]
+        outputs[job.name] = (f"Stage 1: Expert {clip}", clip, "", "")
     for seed in range(seeds):
         tag = f"seed{seed}"
-        for ratio in dagger_ratios:
+        for ratio in pp.dagger_ratios:
             name, slug = variant_name(ratio), variant_slug(ratio)
             outputs[f"distill_r{ratio:g} {tag}"] = (
                 f"Stage 2: {name}",
@@ -490,7 +573,7 @@ def run_pipeline(
             f"Direct PPO, {pp.long_scratch_samples / 1e6:g} M samples (seed0)",
         )  # fmt: skip
     row_order = [f"Stage 1: Expert {c}" for c in pp.clips]
-    names = list(dict.fromkeys(o[0] for o in outputs.values()))
+    names = list(dict.fromkeys(o[0] for o in outputs.values() if not o[0].startswith("Stage 1")))
     row_order += sorted(names, key=lambda n: ("Stage 2" not in n, "Stage 3" not in n))
     finished: list[dict] = []  # the rows of the trainings that have finished
 
@@ -498,8 +581,9 @@ def run_pipeline(
         return {
             "preset": preset,
             "clips": list(pp.clips),
+            "held_out": list(pp.held_out),
             "seeds": seeds,
-            "dagger_ratios": list(dagger_ratios),
+            "dagger_ratios": list(pp.dagger_ratios),
             "jobs": jobs,
             "eval_trials": pp.eval_trials,
             "wall_s": round(time.perf_counter() - t_start, 1),
@@ -514,8 +598,11 @@ def run_pipeline(
     def add_row(job: Job, row: dict | None = None) -> None:
         row_name, slug, curve, label = outputs[job.name]
         if row is None:  # a training that finished now: release it, evaluate the release copy
-            ckpt = release_run(job.run, out_dir, slug)
-            row = _eval_row(evaluate_checkpoint(ckpt, perturbed=perturbed))
+            ckpt = release_run(job.run, out_dir, slug, job.kind)
+            if job.kind == "expert":
+                row = _eval_row(evaluate_checkpoint(ckpt, clips=[slug], perturbed=perturbed))
+            else:
+                row = evaluate_row(ckpt)
             summary = json.loads((job.run / "summary.json").read_text())
             row.update(
                 seed=job.cfg.seed,
@@ -527,9 +614,12 @@ def run_pipeline(
             if job.kind == "finetune":  # stage 3 must help at the end of its budget, too
                 last = evaluate_checkpoint(job.run / "checkpoints" / "last.pt", perturbed=perturbed)
                 row["end_of_budget"] = _eval_row(last) | {"iteration": last["iteration"]}
-            (out_dir / "runs" / slug / ROW_FILE).write_text(json.dumps(row, indent=1))
+            (release_paths(out_dir, slug, job.kind)[1] / ROW_FILE).write_text(
+                json.dumps(row, indent=1)
+            )
         rows.setdefault(row_name, []).append(row)
-        curves.setdefault(curve, {})[label] = out_dir / "runs" / slug
+        if curve:
+            curves.setdefault(curve, {})[label] = release_paths(out_dir, slug, job.kind)[1]
         finished.append(row)
         write_table(ordered_rows(), out_dir, info_now())
 
@@ -544,10 +634,14 @@ def run_pipeline(
             print(f"[pipeline] {job.name}: released in {out_dir}, reused", flush=True)
             add_row(job, row)
             for later in planned:
-                if later.after == job.name and not (later.run / "summary.json").is_file():
-                    later.init, later.after = out_dir / "checkpoints" / f"{slug}.pt", None
+                if job.name not in later.after:
+                    continue
+                later.after = tuple(a for a in later.after if a != job.name)
+                if later.kind == "finetune" and not (later.run / "summary.json").is_file():
+                    later.init = release_paths(out_dir, slug, job.kind)[0]
         else:
             to_run.append(job)
+
     _run_jobs(to_run, jobs, show_progress, threads, on_done=add_row)
     rows = ordered_rows()
     info = info_now()
@@ -560,6 +654,19 @@ def _mean_std(values: list[float]) -> str:
     if len(values) == 1:
         return f"{values[0]:.4f}"
     return f"{statistics.mean(values):.4f} ± {statistics.stdev(values):.4f}"
+
+
+def _clip_cell(runs: list[dict], clip: str, side: str | None = None) -> str:
+    """A clip's cell over seeds: success (gt_err); robust success. ``side``: read the rows'
+    ``held_out`` evaluations instead of their own."""
+    runs = [r[side] for r in runs if side in r] if side else runs
+    vals = [r["clips"][clip] for r in runs if clip in r["clips"]]
+    if not vals:
+        return ""
+    s = sum(v[0] for v in vals) / len(vals)
+    g = sum(v[1] for v in vals) / len(vals)
+    rs = [r["clips_robust"][clip] for r in runs if clip in r.get("clips_robust", {})]
+    return f"{s:.2f} ({g:.3f})" + (f"; {sum(rs) / len(rs):.2f}" if rs else "")
 
 
 def write_table(rows: dict[str, list[dict]], out_dir: Path, info: dict) -> list[Path]:
@@ -590,30 +697,36 @@ def write_table(rows: dict[str, list[dict]], out_dir: Path, info: dict) -> list[
             else []
         ),
         "",
-        "| " + " | ".join([*head, *clips]) + " |",
-        "|" + "---|" * (len(head) + len(clips)),
+    ]
+    held_out = info.get("held_out") or []
+    if held_out:
+        head += [f"Held-out clips, zero-shot: {'robust ' if trials else ''}success (↑)"]
+        md += [f"Held-out clips (no training saw them): {', '.join(held_out)}.", ""]
+    wide = len(clips) + len(held_out) > 8  # per-clip cells in a table of their own, clips as rows
+    cell_clips = [] if wide else clips
+    md += [
+        "| " + " | ".join([*head, *cell_clips]) + " |",
+        "|" + "---|" * (len(head) + len(cell_clips)),
     ]
     csv_rows = []
     for name, runs in rows.items():
         succ = _mean_std([r["success"] for r in runs])
         gt = _mean_std([r["gt_err"] for r in runs])
-        cells = []
-        for c in clips:
-            vals = [r["clips"][c] for r in runs if c in r["clips"]]
-            if not vals:
-                cells.append("")
-                continue
-            s = sum(v[0] for v in vals) / len(vals)
-            g = sum(v[1] for v in vals) / len(vals)
-            rs = [r["clips_robust"][c] for r in runs if c in r.get("clips_robust", {})]
-            cells.append(f"{s:.2f} ({g:.3f})" + (f"; {sum(rs) / len(rs):.2f}" if rs else ""))
+        cells = [_clip_cell(runs, c) for c in cell_clips]
         robust = [_mean_std([r["robust_success"] for r in runs])] if trials else []
-        md.append("| " + " | ".join([name, succ, gt, *robust, *cells]) + " |")
+        key = "robust_success" if trials else "success"
+        held = [r["held_out"][key] for r in runs if "held_out" in r]
+        zero_shot = [_mean_std(held) if held else ""] if held_out else []
+        md.append("| " + " | ".join([name, succ, gt, *robust, *zero_shot, *cells]) + " |")
         for i, r in enumerate(runs):
             row = {"experiment": name, "seed": r.get("seed", i)}
             row.update(success=r["success"], gt_err=r["gt_err"])
             if trials:
                 row["robust_success"] = r["robust_success"]
+            if held_out:
+                h = r.get("held_out", {})
+                row["held_out_success"] = h.get("success", "")
+                row["held_out_robust_success"] = h.get("robust_success", "")
             for key in ("checkpoint", "samples", "train_wall_s", "best_iteration"):
                 row[key] = r.get(key, "")
             for c in clips:
@@ -621,6 +734,22 @@ def write_table(rows: dict[str, list[dict]], out_dir: Path, info: dict) -> list[
                     row[f"{c}_success"] = int(r["clips"][c][0])
                     row[f"{c}_gt_err"] = round(r["clips"][c][1], 6)
             csv_rows.append(row)
+    if wide:
+        unified = [n for n in rows if not n.startswith("Stage 1")]
+        md += [
+            "",
+            "Per clip, success (gt_err m)" + ("; robust success" if trials else "")
+            + ", mean over seeds; `expert`: the clip's stage-1 expert"
+            + (" (held-out clips: zero-shot)" if held_out else "") + ":",
+            "",
+            "| clip | expert | " + " | ".join(unified) + " |",
+            "|" + "---|" * (2 + len(unified)),
+        ]  # fmt: skip
+        for c in [*clips, *held_out]:
+            expert = _clip_cell(rows.get(f"Stage 1: Expert {c}", []), c)
+            side = "held_out" if c in held_out else None
+            cells = [_clip_cell(rows[n], c, side) for n in unified]
+            md.append(f"| {c} | {expert} | " + " | ".join(cells) + " |")
     out_dir.mkdir(parents=True, exist_ok=True)
     md_path, csv_path = out_dir / "table1.md", out_dir / "table1.csv"
     md += [
@@ -661,6 +790,7 @@ def write_table(rows: dict[str, list[dict]], out_dir: Path, info: dict) -> list[
         "success",
         "gt_err",
         *(["robust_success"] if trials else []),
+        *(["held_out_success", "held_out_robust_success"] if held_out else []),
         "checkpoint",
         "samples",
         "train_wall_s",
