@@ -136,6 +136,7 @@ def test_smoke_pipeline_writes_table_and_plots(tmp_path, experts, capsys, monkey
     again = evaluate_checkpoint(row["checkpoint"])
     assert again["gt_err"] == pytest.approx(float(row["gt_err"]), abs=1e-6)
     assert (out / "runs" / "stage3_bc25_dagger75_ppo_seed0" / "metrics.csv").is_file()
+    assert (out / "checkpoints" / "stage3_bc25_dagger75_ppo_seed0_end.pt").is_file()  # last.pt
     assert int(row["samples"]) > 0 and row["best_iteration"]
     assert "`" + row["checkpoint"] + "`" in table
     # a second invocation reuses every run: nothing is trained again

@@ -612,7 +612,10 @@ def run_pipeline(
                 eval_trials=pp.eval_trials,
             )
             if job.kind == "finetune":  # stage 3 must help at the end of its budget, too
-                last = evaluate_checkpoint(job.run / "checkpoints" / "last.pt", perturbed=perturbed)
+                end = slim_checkpoint(
+                    job.run / "checkpoints" / "last.pt", ckpt.with_name(f"{slug}_end.pt")
+                )
+                last = evaluate_checkpoint(end, perturbed=perturbed)
                 row["end_of_budget"] = _eval_row(last) | {"iteration": last["iteration"]}
             (release_paths(out_dir, slug, job.kind)[1] / ROW_FILE).write_text(
                 json.dumps(row, indent=1)
@@ -770,8 +773,8 @@ def write_table(rows: dict[str, list[dict]], out_dir: Path, info: dict) -> list[
     if ends:
         md += [
             "",
-            "Stage 3 at the end of its budget (`checkpoints/last.pt` of the run, beside the best "
-            "checkpoint above):",
+            "Stage 3 at the end of its budget (the run's last checkpoint, released as "
+            "`checkpoints/<row>_end.pt`):",
             "",
             "| Experiment | seed | iteration | success | gt_err | robust success |",
             "|---|---|---|---|---|---|",
