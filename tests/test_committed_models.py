@@ -106,6 +106,7 @@ def test_demo_evaluates_the_best_unified_policy_and_renders_each_clip(tmp_path, 
     ]
     best = max(rows, key=_rank)
     assert best["experiment"] == name  # Table 1's best, shipped byte for byte
+    assert int(best["seed"]) == DEMO.get("seed", 0)
     assert (ROOT / best["checkpoint"]).read_bytes() == ckpt.read_bytes()
     args = ["demo", "--out", str(tmp_path), "--seconds", "0.2", "--width", "64", "--height", "48"]
     assert main(args) == 0
