@@ -626,14 +626,12 @@ def run_pipeline(
         finished.append(row)
         write_table(ordered_rows(), out_dir, info_now())
 
-    # runs released by an earlier invocation are reused from out_dir, and their fine-tunes
-    # start from the released student
+    # runs released by an earlier invocation (with this configuration) are reused from out_dir
+    # without evaluating them again, and their fine-tunes start from the released student
     to_run = []
     for job in planned:
         row_name, slug, _, _ = outputs[job.name]
-        if (job.run / "summary.json").is_file():
-            to_run.append(job)  # the run folder is the truth where it exists
-        elif (row := released_row(job, out_dir, slug, pp.eval_trials)) is not None:
+        if (row := released_row(job, out_dir, slug, pp.eval_trials)) is not None:
             print(f"[pipeline] {job.name}: released in {out_dir}, reused", flush=True)
             add_row(job, row)
             for later in planned:
