@@ -148,8 +148,16 @@ def test_batched_trials_equal_single_trials(path):
     env = policy.make_env(clips, num_envs=4, eval_clip_ids=torch.tensor([1, 0, 0, 1]))
     batched = run_trials(policy.actor, env, torch.full((4,), 20))
     assert batched.clip_ids.tolist() == [1, 0, 0, 1]
-    torch.testing.assert_close(batched.gt_err, single.gt_err[[1, 0, 0, 1]], rtol=0, atol=1e-12)
-    assert summarize(batched, clips) == summarize(single, clips)
+    # equal to float32 rounding: on some CPUs (AVX2 MKL) a GEMM's bits depend on its row count,
+    # and 20 closed-loop steps carry them on (measured: 1.1e-9 m)
+    torch.testing.assert_close(batched.gt_err, single.gt_err[[1, 0, 0, 1]], rtol=0, atol=1e-6)
+    b, s = summarize(batched, clips), summarize(single, clips)
+    assert b["success"] == s["success"] and b["gt_err"] == pytest.approx(s["gt_err"], abs=1e-6)
+    for clip in clips:
+        assert b["clips"][clip]["success"] == s["clips"][clip]["success"]
+        assert b["clips"][clip]["steps"] == s["clips"][clip]["steps"]
+        for key in ("gt_err", "gt_err_max"):
+            assert b["clips"][clip][key] == pytest.approx(s["clips"][clip][key], abs=1e-6)
     one = summarize(single, clips)["clips"][CLIP]
     assert one["steps"] == 20 and one["gt_err"] == pytest.approx(float(single.gt_err[0]))
     with pytest.raises(ValueError, match="crouch"):
