@@ -284,7 +284,7 @@ def test_pipeline_trains_a_missing_expert_from_a_warm_start_and_scores_held_out_
     assert json.loads((out / "table1.json").read_text())["rows"] == data["rows"]
 
 
-def test_a_table_of_many_clips_puts_the_clips_in_rows():
+def test_a_table_of_many_clips_puts_the_clips_in_rows(tmp_path):
     from polymimic.learn.pipeline import write_table
 
     clips = [f"c{i}" for i in range(9)]
@@ -292,11 +292,7 @@ def test_a_table_of_many_clips_puts_the_clips_in_rows():
     row["held_out"] = {"success": 0.0, "gt_err": 0.7, "clips": {"h": (False, 0.7)}}
     info = {"preset": "p", "clips": clips, "held_out": ["h"], "seeds": 1, "jobs": 1, "wall_s": 1,
             "train_wall_s": 1}  # fmt: skip
-    import tempfile
-    from pathlib import Path
-
-    with tempfile.TemporaryDirectory() as d:
-        write_table({"Stage 2: BC w/o DAgger": [row]}, Path(d), info)
-        md = (Path(d) / "table1.md").read_text()
+    write_table({"Stage 2: BC w/o DAgger": [row]}, tmp_path, info)
+    md = (tmp_path / "table1.md").read_text()
     assert "| c8 |  | 1.00 (0.050) |" in md and "| h |  | 0.00 (0.700) |" in md
     assert "| Stage 2: BC w/o DAgger | 1.0000 | 0.0500 | 0.0000 |" in md

@@ -509,8 +509,8 @@ def run_pipeline(
     rows: dict[str, list[dict]] = {}
     curves: dict[str, dict[str, Path]] = {}
 
-    def evaluate_row(ckpt: Path, clips=None) -> dict:
-        row = _eval_row(evaluate_checkpoint(ckpt, clips=clips, perturbed=perturbed))
+    def evaluate_row(ckpt: Path) -> dict:
+        row = _eval_row(evaluate_checkpoint(ckpt, perturbed=perturbed))
         if pp.held_out:  # zero-shot: clips no training of the chain has seen
             row["held_out"] = _eval_row(
                 evaluate_checkpoint(ckpt, clips=list(pp.held_out), perturbed=perturbed)
