@@ -296,3 +296,15 @@ def test_a_table_of_many_clips_puts_the_clips_in_rows(tmp_path):
     md = (tmp_path / "table1.md").read_text()
     assert "| c8 |  | 1.00 (0.050) |" in md and "| h |  | 0.00 (0.700) |" in md
     assert "| Stage 2: BC w/o DAgger | 1.0000 | 0.0500 | 0.0000 |" in md
+
+
+def test_a_job_that_starts_alone_gets_every_core():
+    from polymimic.learn.pipeline import _auto_threads
+
+    # the distillation after its experts (nothing else ready, nothing running): both cores
+    assert _auto_threads(cores=2, workers=2, ready=1, running=0) == 2
+    # two experts side by side, or one starting beside a running job: a core each
+    assert _auto_threads(cores=2, workers=2, ready=2, running=0) == 1
+    assert _auto_threads(cores=2, workers=2, ready=1, running=1) == 1
+    assert _auto_threads(cores=16, workers=3, ready=4, running=0) == 5
+    assert _auto_threads(cores=1, workers=2, ready=2, running=0) == 1

@@ -422,13 +422,23 @@ def plan_jobs(
     return jobs
 
 
+def _auto_threads(cores: int, workers: int, ready: int, running: int) -> int:
+    """Threads for a job about to start. A job that is the only one ready while none runs is
+    one every pending job waits for (a distillation after its experts, a fine-tune after its
+    distillation): it gets every core, which would otherwise idle while it trains."""
+    if ready == 1 and running == 0:
+        return cores
+    return max(1, cores // workers)
+
+
 def _run_jobs(
     jobs: list[Job], workers: int, show_progress: bool, threads: int = 0, on_done=None
 ) -> None:
     """Run jobs in dependency order, ``workers`` at a time in separate processes (each with
-    ``threads`` threads, default cpu_count // workers) or, with one worker, here with progress
-    bars (``threads`` 0: torch's and MuJoCo's defaults). ``on_done(job)`` runs here after each
-    job has finished (Table 1's rows land as their trainings do)."""
+    ``threads`` threads, default cpu_count // workers, or every core for a job that starts
+    alone while all the others wait for it) or, with one worker, here with progress bars
+    (``threads`` 0: torch's and MuJoCo's defaults). ``on_done(job)`` runs here after each job
+    has finished (Table 1's rows land as their trainings do)."""
     on_done = on_done or (lambda job: None)
     if workers <= 1:
         for job in jobs:
@@ -437,20 +447,22 @@ def _run_jobs(
             on_done(job)
         return
 
-    threads = threads or max(1, (os.cpu_count() or 1) // workers)
+    cores = os.cpu_count() or 1
     pending, running, finished = list(jobs), {}, set()
     t0 = time.perf_counter()
     ctx = multiprocessing.get_context("spawn")
     with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
         while pending or running:
-            for job in [j for j in pending if all(a in finished for a in j.after)]:
+            ready = [j for j in pending if all(a in finished for a in j.after)]
+            for job in ready:
                 if len(running) >= workers:
                     break
                 pending.remove(job)
-                running[pool.submit(run_job, job, threads)] = job
+                job_threads = threads or _auto_threads(cores, workers, len(ready), len(running))
+                running[pool.submit(run_job, job, job_threads)] = job
                 print(
                     f"[pipeline {time.perf_counter() - t0:6.0f} s] start {job.name} "
-                    f"({threads} thread(s)): {job.run}",
+                    f"({job_threads} thread(s)): {job.run}",
                     flush=True,
                 )
             done, _ = wait(running, return_when=FIRST_COMPLETED)
