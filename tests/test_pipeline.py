@@ -296,6 +296,13 @@ def test_a_table_of_many_clips_puts_the_clips_in_rows(tmp_path):
     md = (tmp_path / "table1.md").read_text()
     assert "| c8 |  | 1.00 (0.050) |" in md and "| h |  | 0.00 (0.700) |" in md
     assert "| Stage 2: BC w/o DAgger | 1.0000 | 0.0500 | 0.0000 |" in md
+    # experts only (the unified rows still training): every line of the clip table has the
+    # header's columns
+    expert = {"success": 1.0, "gt_err": 0.04, "seed": 0, "clips": {c: (True, 0.04) for c in clips}}
+    write_table({f"Stage 1: Expert {c}": [expert] for c in clips}, tmp_path, info)
+    table = [ln for ln in (tmp_path / "table1.md").read_text().splitlines() if ln.startswith("| c")]
+    assert table[0] == "| clip | expert |" and "| c8 | 1.00 (0.040) |" in table
+    assert {ln.count("|") for ln in table} == {3}
 
 
 def test_a_job_that_starts_alone_gets_every_core():

@@ -690,7 +690,7 @@ def write_table(rows: dict[str, list[dict]], out_dir: Path, info: dict) -> list[
     md = [
         "# Table 1: tracking success rate and eval gt_err",
         "",
-        f"preset `{info['preset']}`, clips {', '.join(clips)}, seeds {info['seeds']}; stage 2-3 "
+        f"preset `{info['preset']}`, clips {', '.join(clips)}, seeds {info['seeds']}; "
         f"training {info['train_wall_s'] / 60:.0f} min in all ({info['jobs']} at a time), this "
         f"command {info['wall_s'] / 60:.0f} min. Each cell: success (gt_err m); mean ± std over "
         "seeds. Every number is `polymimic eval` of the checkpoint listed below"
@@ -755,14 +755,14 @@ def write_table(rows: dict[str, list[dict]], out_dir: Path, info: dict) -> list[
             + ", mean over seeds; `expert`: the clip's stage-1 expert"
             + (" (held-out clips: zero-shot)" if held_out else "") + ":",
             "",
-            "| clip | expert | " + " | ".join(unified) + " |",
+            "| " + " | ".join(["clip", "expert", *unified]) + " |",
             "|" + "---|" * (2 + len(unified)),
         ]  # fmt: skip
         for c in [*clips, *held_out]:
             expert = _clip_cell(rows.get(f"Stage 1: Expert {c}", []), c)
             side = "held_out" if c in held_out else None
             cells = [_clip_cell(rows[n], c, side) for n in unified]
-            md.append(f"| {c} | {expert} | " + " | ".join(cells) + " |")
+            md.append("| " + " | ".join([c, expert, *cells]) + " |")
     out_dir.mkdir(parents=True, exist_ok=True)
     md_path, csv_path = out_dir / "table1.md", out_dir / "table1.csv"
     md += [
