@@ -34,22 +34,19 @@ def main() -> None:
     args = ap.parse_args()
     runs, out = Path(args.runs), Path(args.out)
     ckpt, logs = release_paths(out, args.clip, "expert")
+    budget = [f"max_minutes={args.minutes}"]
     run = runs / "experts" / args.clip
+    if not (run / "checkpoints" / "last.pt").is_file():  # a fresh clone: from the release
+        run = runs / "experts" / f"{args.clip}_more"
     if (run / "checkpoints" / "last.pt").is_file():
-        trainer = PPOTrainer(None, run, resume=True, overrides=[f"max_minutes={args.minutes}"])
+        trainer = PPOTrainer(None, run, resume=True, overrides=budget)
     else:
         cfg = from_dict(TrainConfig, json.loads((logs / "config.json").read_text()))
-        cfg = merge(cfg, {"max_minutes": args.minutes})
-        run = runs / "experts" / f"{args.clip}_more"
         warm = run.with_name(f"{args.clip}_warm_start.pt")  # the release is replaced below
-        if not warm.is_file():
-            warm.parent.mkdir(parents=True, exist_ok=True)
-            shutil.copyfile(ckpt, warm)
-        resume = (run / "checkpoints" / "last.pt").is_file()
-        trainer = (
-            PPOTrainer(None, run, resume=True)
-            if resume
-            else PPOTrainer(cfg, run, kind="expert", init_checkpoint=warm)
+        warm.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(ckpt, warm)
+        trainer = PPOTrainer(
+            merge(cfg, {"max_minutes": args.minutes}), run, kind="expert", init_checkpoint=warm
         )
     summary = trainer.train()
     print(json.dumps({k: summary.get(k) for k in ("stop_reason", "samples", "wall_s", "best")}))
