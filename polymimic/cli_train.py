@@ -233,7 +233,7 @@ def _cmd_demo(args) -> None:
         raise UserError(f"{ckpt}: no unified policy there (train one: `polymimic pipeline`)")
     t0 = time.perf_counter()
     policy = load_policy(ckpt)
-    results = evaluate_policy(policy)
+    results = evaluate_policy(policy, clips=_check_clips(args.clips) if args.clips else None)
     print(format_results(results))
     print(f"evaluated {len(results['clips'])} clips in {time.perf_counter() - t0:.1f} s")
     for clip in results["clips"]:
@@ -414,6 +414,9 @@ def add_commands(sub) -> None:
         "--checkpoint",
         type=checkpoint_arg,
         help="a checkpoint file or released model (default: Table 1's best unified policy)",
+    )
+    d.add_argument(
+        "--clips", nargs="+", help="clip names or groups to show (default: the policy's clips)"
     )
     d.add_argument("--out", default="demo", help="video folder (default: ./demo)")
     d.add_argument("--seconds", type=float, default=3.0, help="video length per clip")

@@ -121,3 +121,13 @@ def test_demo_evaluates_the_best_unified_policy_and_renders_each_clip(tmp_path, 
     assert set(printed) == set(clips)
     for clip, gt_err in printed.items():
         assert gt_err == pytest.approx(float(best[f"{clip}_gt_err"]), abs=1e-3)
+
+
+def test_demo_clips_shows_only_the_clips_named(tmp_path, capsys):
+    from polymimic.cli import main
+
+    args = ["demo", "--clips", "crawl", "--out", str(tmp_path), "--seconds", "0.2"]
+    assert main([*args, "--width", "64", "--height", "48"]) == 0
+    assert [p.name for p in tmp_path.glob("*.mp4")] == ["crawl.mp4"]
+    assert "crawl" in capsys.readouterr().out
+    assert main(["demo", "--clips", "no_such_clip", "--out", str(tmp_path)]) == 2
