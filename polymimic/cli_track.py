@@ -125,7 +125,7 @@ def _adapt(args, policy, run_takes, results: dict, perturbed, out: Path) -> dict
     print(f"adapt: evaluating the policy on its {len(replay)} training clip(s) (the replay)")
     before = {n: results[t.name] for n, t in zip(new_names, run_takes, strict=True)}
     before.update(evaluate_clips(policy, replay, replay_names, perturbed))
-    cfg = adapt_config(policy, clips, args.adapt, args.preset, args.set)
+    cfg = adapt_config(policy, clips, args.adapt, args.preset, args.set, new_clips=len(run_takes))
     print(f"adapt: {args.adapt:g} min of PPO on {len(clips)} clips ({len(run_takes)} new)")
     run = out / "adapt"
     summary = PPOTrainer(cfg, run, init_checkpoint=policy.path, kind="finetune").train()

@@ -258,17 +258,25 @@ def verdict(take: Take, result: dict | None, limits: TrackLimits = LIMITS) -> tu
 # -------------------------------------------------------------------------------- --adapt
 
 
+# the share of the --adapt episodes that start on the new clips; the replay gets the rest. With
+# every clip sampled alike, a new take among the 23 of a leave-out policy got 1/24 of 10 minutes
+# (~50 k samples) and was not learnt, while its warm-started expert needed 0.66 M on its own
+ADAPT_NEW_CLIP_SHARE = 0.5
+
+
 def adapt_config(
     student,
     clips: list[str],
     minutes: float,
     preset: str = "robust",
     overrides: list[str] | None = None,
+    new_clips: int = 0,
 ) -> TrainConfig:
     """The PPO fine-tune of ``student`` (a loaded Policy) on ``clips`` for ``minutes``: the
     pipeline preset's stage-3 settings (``finetune``) from the student's network and env, on
-    the cpu backend, with the evaluator's perturbations drawn at every reset; ``overrides``
-    (``FIELD=VALUE`` of the TrainConfig) win."""
+    the cpu backend, with the evaluator's perturbations drawn at every reset; the first
+    ``new_clips`` of ``clips`` share ADAPT_NEW_CLIP_SHARE of the episodes (the rest, the
+    replay, the others); ``overrides`` (``FIELD=VALUE`` of the TrainConfig) win."""
     if preset not in PIPELINE_PRESETS:
         known = ", ".join(PIPELINE_PRESETS)
         raise UserError(f"unknown pipeline preset '{preset}' (choose from {known})")
@@ -281,7 +289,18 @@ def adapt_config(
         clips=tuple(clips),
         max_minutes=float(minutes),
         env={"backend": "cpu", "perturb": dataclasses.asdict(ADAPT_PERTURBATION)},
+        clip_weights=_adapt_weights(len(clips), new_clips),
     )
+
+
+def _adapt_weights(num_clips: int, new_clips: int) -> tuple[float, ...]:
+    """Sampling weights: ADAPT_NEW_CLIP_SHARE over the first ``new_clips``, the rest over the
+    others; () (equal) when either side is empty."""
+    replay = num_clips - new_clips
+    if new_clips <= 0 or replay <= 0:
+        return ()
+    share = ADAPT_NEW_CLIP_SHARE
+    return (share / new_clips,) * new_clips + ((1 - share) / replay,) * replay
 
 
 def clip_label(clip: str) -> str:

@@ -67,6 +67,8 @@ def test_values_are_read_as_their_fields_type():
         ("env.sim.timestep=0.1", r"env.sim.timestep: 0.1 is out of range \(float in \(0, 0.05\]\)"),
         ("env.seed=3", r"set seed=3 instead"),
         ("clips=", r"at least one clip"),
+        ("clip_weights=1,2", r"clip_weights: one weight >= 0 per clip \(1, not all 0\), got 2"),
+        ("clip_weights=0", r"clip_weights: one weight >= 0 per clip"),
         ("target_gt_err=nan", r"expected a number, got nan"),
         ("no_equals_sign", r"FIELD=VALUE"),
     ],
@@ -143,3 +145,12 @@ def test_cli_config_prints_the_resolved_preset(capsys):
     assert shown["ppo"]["epochs"] == 7 and shown["env"]["action_mode"] == "residual"
     assert main(["config", "distill", "--preset", "smoke"]) == 0
     assert "dagger_ratio" in capsys.readouterr().out
+
+
+def test_clip_weights_set_each_clips_share_of_the_training_episodes():
+    from polymimic.env.factory import make_library
+
+    cfg = make_config("cpu", ["clips=walk,crawl", "clip_weights=3,1"])
+    library = make_library(cfg.env, cfg.clips, cfg.clip_weights)
+    assert library.weights.tolist() == [0.75, 0.25]
+    assert make_library(cfg.env, cfg.clips, ()).weights.tolist() == [0.5, 0.5]  # empty: equal

@@ -16,7 +16,13 @@ from polymimic.eval.core import PerturbedEvalConfig
 from polymimic.eval.evaluate import evaluate_policy
 from polymimic.motion.clip import clip_from_qpos, forward_kinematics
 from polymimic.policy.loader import load_policy
-from polymimic.track import LIMITS, longest_run, trackability, untrackable_reasons
+from polymimic.track import (
+    ADAPT_NEW_CLIP_SHARE,
+    LIMITS,
+    longest_run,
+    trackability,
+    untrackable_reasons,
+)
 
 STAND = SHIPPED_DATA / "raw" / "accad_female1" / "Female1_A01_Stand.bvh"
 REPO = Path(__file__).resolve().parents[1]
@@ -111,6 +117,9 @@ def test_track_adapt_reports_before_and_after_on_new_and_replayed_clips(
     assert adapted.kind == "finetune" and adapted.trained_env_config.perturb.yaw_deg == 180
     assert set(report["before"]) == set(report["after"]) == {"stand", "walk"}
     assert set(report["groups"]) == {"new clips (1)", "replay clips (1)"}
+    # the new clip gets its share of the episodes however many clips the replay holds
+    weights = json.loads((out / "adapt" / "config.json").read_text())["clip_weights"]
+    assert weights == pytest.approx([ADAPT_NEW_CLIP_SHARE, 1 - ADAPT_NEW_CLIP_SHARE])
     assert report["summary"]["stop_reason"] == "max_iterations"  # the smoke preset: 2
     assert "after adapting: stand: " in stdout and "replay clips (1)" in stdout
     # a second adaptation into the same folder is refused before any work, as are bad settings

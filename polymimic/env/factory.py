@@ -24,14 +24,17 @@ def env_device(env_cfg: TrackingEnvConfig) -> torch.device:
 
 
 def make_library(
-    env_cfg: TrackingEnvConfig, clips: Sequence[str | Clip] | MotionLibrary
+    env_cfg: TrackingEnvConfig,
+    clips: Sequence[str | Clip] | MotionLibrary,
+    weights: Sequence[float] | None = None,
 ) -> MotionLibrary:
     """The MotionLibrary of ``clips`` (dataset names, clip file paths or Clips) on the device of
-    envs of these settings (the simulator's); a MotionLibrary passed in is returned as it is."""
+    envs of these settings (the simulator's), sampling clips by ``weights`` (default: equally);
+    a MotionLibrary passed in is returned as it is."""
     if isinstance(clips, MotionLibrary):
         return clips
     loaded = [c if isinstance(c, Clip) else load_clip(resolve_clip(str(c))) for c in clips]
-    return MotionLibrary(loaded, device=env_device(env_cfg))
+    return MotionLibrary(loaded, device=env_device(env_cfg), weights=weights or None)
 
 
 def make_env(

@@ -25,6 +25,9 @@ class RunConfig(Config):
     """What every training run has: its clips, environment, network, budgets and cadence."""
 
     clips: tuple[str, ...] = param(("walk",), "clip names of the dataset spec")
+    clip_weights: tuple[float, ...] = param(
+        (), "each clip's share of the training episodes, in the order of clips (empty: equal)"
+    )
     num_envs: int = param(512, "parallel environments", ge=1, le=1 << 20)
     max_iterations: int = param(1000, "stop after this many iterations", ge=1)
     max_minutes: float = param(0.0, "stop after this wall time (0: no limit)", ge=0)
@@ -42,6 +45,12 @@ class RunConfig(Config):
         self.clips = expand_clips(self.clips)  # a group of the dataset spec -> its clips
         if not self.clips:
             raise UserError(f"{type(self).__name__}.clips: at least one clip is needed")
+        w = self.clip_weights
+        if w and (len(w) != len(self.clips) or not all(x >= 0 for x in w) or not sum(w) > 0):
+            raise UserError(
+                f"{type(self).__name__}.clip_weights: one weight >= 0 per clip ({len(self.clips)}"
+                f", not all 0), got {len(w)}: {w}"
+            )
         if self.env.seed != 0:  # one seed per run: the environment's is derived from it
             raise UserError(
                 f"{type(self).__name__}.env.seed: a run's environment is seeded by its 'seed' "

@@ -16,7 +16,7 @@ from pathlib import Path
 import torch
 
 from polymimic.configs import apply_overrides
-from polymimic.env.factory import env_device, make_env
+from polymimic.env.factory import env_device, make_env, make_library
 from polymimic.errors import UserError
 from polymimic.eval.evaluate import evaluate_actor
 from polymimic.learn import distributed
@@ -119,7 +119,8 @@ class DistillTrainer(Trainer):
         env_cfg = env_config_of(self.train_cfg)
         self.bank.check_physics(env_cfg.sim)
         seed_offset = self._init_process(env_device(env_cfg), cfg.threads, cfg.seed)
-        self.env = make_env(env_cfg, cfg.clips, cfg.num_envs, seed=env_cfg.seed + seed_offset)
+        library = make_library(env_cfg, cfg.clips, cfg.clip_weights)
+        self.env = make_env(env_cfg, library, cfg.num_envs, seed=env_cfg.seed + seed_offset)
         check_obs_layout(self.bank.obs_layout, self.env.obs_layout, "the experts",
                          "the distillation environment")  # fmt: skip
         self.device = self.env.device

@@ -12,7 +12,7 @@ from pathlib import Path
 import torch
 
 from polymimic.configs import apply_overrides
-from polymimic.env.factory import env_device, make_env
+from polymimic.env.factory import env_device, make_env, make_library
 from polymimic.eval.evaluate import evaluate_actor
 from polymimic.learn import distributed
 from polymimic.learn.config import TrainConfig, config_from_dict, config_to_dict
@@ -49,7 +49,8 @@ class PPOTrainer(Trainer):
         self.init_checkpoint = str(init_checkpoint or (state or {}).get("init_checkpoint", ""))
         env_cfg = env_config_of(cfg)
         seed_offset = self._init_process(env_device(env_cfg), cfg.threads, cfg.seed)
-        self.env = make_env(env_cfg, cfg.clips, cfg.num_envs, seed=env_cfg.seed + seed_offset)
+        library = make_library(env_cfg, cfg.clips, cfg.clip_weights)
+        self.env = make_env(env_cfg, library, cfg.num_envs, seed=env_cfg.seed + seed_offset)
         self.obs_layout = self.env.obs_layout
         obs_dim, act_dim = self.env.obs_dim, self.env.act_dim
         # built on the CPU (the same initial weights for a given seed on any device), then moved
