@@ -275,8 +275,8 @@ def adapt_config(
     """The PPO fine-tune of ``student`` (a loaded Policy) on ``clips`` for ``minutes``: the
     pipeline preset's stage-3 settings (``finetune``) from the student's network and env, on
     the cpu backend, with the evaluator's perturbations drawn at every reset; the first
-    ``new_clips`` of ``clips`` share ADAPT_NEW_CLIP_SHARE of the episodes (the rest, the
-    replay, the others); ``overrides`` (``FIELD=VALUE`` of the TrainConfig) win."""
+    ``new_clips`` of ``clips`` share ADAPT_NEW_CLIP_SHARE of the episodes and the others (the
+    replay) the rest; ``overrides`` (``FIELD=VALUE`` of the TrainConfig) win."""
     if preset not in PIPELINE_PRESETS:
         known = ", ".join(PIPELINE_PRESETS)
         raise UserError(f"unknown pipeline preset '{preset}' (choose from {known})")

@@ -117,7 +117,7 @@ def test_track_adapt_reports_before_and_after_on_new_and_replayed_clips(
     assert adapted.kind == "finetune" and adapted.trained_env_config.perturb.yaw_deg == 180
     assert set(report["before"]) == set(report["after"]) == {"stand", "walk"}
     assert set(report["groups"]) == {"new clips (1)", "replay clips (1)"}
-    # the new clip gets its share of the episodes however many clips the replay holds
+    # the run samples the new clip at ADAPT_NEW_CLIP_SHARE (an empty list would be equal shares)
     weights = json.loads((out / "adapt" / "config.json").read_text())["clip_weights"]
     assert weights == pytest.approx([ADAPT_NEW_CLIP_SHARE, 1 - ADAPT_NEW_CLIP_SHARE])
     assert report["summary"]["stop_reason"] == "max_iterations"  # the smoke preset: 2
