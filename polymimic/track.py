@@ -276,7 +276,8 @@ def adapt_config(
     pipeline preset's stage-3 settings (``finetune``) from the student's network and env, on
     the cpu backend, with the evaluator's perturbations drawn at every reset; the first
     ``new_clips`` of ``clips`` share ADAPT_NEW_CLIP_SHARE of the episodes and the others (the
-    replay) the rest; ``overrides`` (``FIELD=VALUE`` of the TrainConfig) win."""
+    replay) the rest, and the KL anchor applies on the replay's states only (the new clips'
+    are ``unanchored_clips``); ``overrides`` (``FIELD=VALUE`` of the TrainConfig) win."""
     if preset not in PIPELINE_PRESETS:
         known = ", ".join(PIPELINE_PRESETS)
         raise UserError(f"unknown pipeline preset '{preset}' (choose from {known})")
@@ -290,6 +291,7 @@ def adapt_config(
         max_minutes=float(minutes),
         env={"backend": "cpu", "perturb": dataclasses.asdict(ADAPT_PERTURBATION)},
         clip_weights=_adapt_weights(len(clips), new_clips),
+        unanchored_clips=tuple(clips[:new_clips]),
     )
 
 

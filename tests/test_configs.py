@@ -69,6 +69,7 @@ def test_values_are_read_as_their_fields_type():
         ("clips=", r"at least one clip"),
         ("clip_weights=1,2", r"clip_weights: one weight >= 0 per clip \(1, not all 0\), got 2"),
         ("clip_weights=0", r"clip_weights: one weight >= 0 per clip"),
+        ("unanchored_clips=crawl", r"unanchored_clips: not among the run's clips: crawl"),
         ("target_gt_err=nan", r"expected a number, got nan"),
         ("no_equals_sign", r"FIELD=VALUE"),
     ],

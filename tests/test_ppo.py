@@ -84,15 +84,21 @@ def test_actor_has_fixed_std_and_small_initial_output():
     assert "log_std" not in dict(actor.named_parameters())  # not learned
 
 
-def _train_bandit(anchor_kl_coef: float = 0.0) -> float:
-    """PPO on reward -(a - 0.5)^2 from a mean near 0; the final mean action."""
+def _train_bandit(anchor_kl_coef: float = 0.0, unanchored_b: bool = False) -> tuple[float, float]:
+    """PPO on reward -(a - 0.5)^2 from a mean near 0, in two contexts A and B (half the envs
+    each; ``unanchored_b``: the KL anchor's weight is 0 on B's samples); the final mean action
+    in each."""
     torch.manual_seed(0)
     actor = Actor(2, 1, hidden=(16,), action_std=0.3)
     critic = Critic(2, hidden=(16,))
     cfg = PPOConfig(horizon=8, epochs=4, minibatches=2, actor_lr=1e-2, critic_lr=1e-2, gamma=0.0,
                     anchor_kl_coef=anchor_kl_coef)  # fmt: skip
     ppo = PPO(actor, critic, cfg)
-    obs = torch.ones(64, 2)
+    obs = torch.zeros(64, 2)
+    obs[:32, 0] = obs[32:, 1] = 1.0  # A: envs 0-31, B: envs 32-63
+    weight = torch.ones(64)
+    if unanchored_b:
+        weight[32:] = 0.0
     for _ in range(30):
         buf = RolloutBuffer(8, 64, 2, 1)
         for _ in range(8):
@@ -108,22 +114,32 @@ def _train_bandit(anchor_kl_coef: float = 0.0) -> float:
                     torch.zeros(64),
                     torch.zeros(64, dtype=torch.bool),
                     torch.ones(64, dtype=torch.bool),
+                    weight,
                 )
         stats = ppo.update(buf)
     assert ("anchor_kl" in stats) == (anchor_kl_coef > 0)
-    return actor.act(obs)[0].mean().item()
+    final = actor.act(obs)[0][:, 0]
+    return final[:32].mean().item(), final[32:].mean().item()
 
 
 def test_ppo_update_improves_a_bandit():
-    final = _train_bandit()
-    assert math.isclose(final, 0.5, abs_tol=0.15), final
+    for final in _train_bandit():
+        assert math.isclose(final, 0.5, abs_tol=0.15), final
 
 
 def test_anchor_kl_holds_the_policy_near_where_it_started():
     """With the KL penalty to the initial policy the mean stops short of the optimum 0.5: the
     penalty's gradient (coef * mean / std^2) balances the advantage's."""
-    free, anchored = _train_bandit(), _train_bandit(anchor_kl_coef=2.0)
+    (free, _), (anchored, _) = _train_bandit(), _train_bandit(anchor_kl_coef=2.0)
     assert 0.05 < anchored < free - 0.25, (anchored, free)
+
+
+def test_anchor_kl_leaves_the_unanchored_samples_free():
+    """--adapt's unanchored clips: a zero anchor weight on context B's samples lets B reach the
+    optimum as without the anchor, while A stays held."""
+    (free_a, free_b), (held_a, free_b_anchored) = _train_bandit(), _train_bandit(2.0, True)
+    assert held_a < free_a - 0.25, (held_a, free_a)
+    assert math.isclose(free_b_anchored, 0.5, abs_tol=0.15), (free_b_anchored, free_b)
 
 
 def test_gaussian_kl_matches_torch_distributions():

@@ -74,7 +74,19 @@ class TrainConfig(RunConfig):
     # a fine-tuned (distilled) network was fitted to its observation statistics; re-estimating
     # them on its own rollouts shifts every input it sees
     freeze_actor_normalizer: bool = param(False, "keep the actor's observation statistics")
+    # --adapt: the KL anchor keeps what the policy did on the clips it knew (the replay), and
+    # leaves the states of the new clips to the advantages
+    unanchored_clips: tuple[str, ...] = param(
+        (), "clips (of clips) on whose states ppo.anchor_kl_coef's KL penalty is not applied"
+    )
     ppo: PPOConfig = param(factory=PPOConfig)
+
+    def check(self) -> None:
+        super().check()
+        if stray := [c for c in self.unanchored_clips if c not in self.clips]:
+            raise UserError(
+                f"TrainConfig.unanchored_clips: not among the run's clips: {', '.join(stray)}"
+            )
 
 
 @dataclass

@@ -111,10 +111,17 @@ class RolloutBuffer:
         self.next_values = z()
         self.terminated = torch.zeros(horizon, num_envs, dtype=torch.bool, device=device)
         self.done = torch.zeros(horizon, num_envs, dtype=torch.bool, device=device)
+        # the KL anchor's weight on each sample (1 everywhere unless the trainer says otherwise)
+        self.anchor_weight = torch.ones(horizon, num_envs, device=device)
         self.step = 0
 
-    def add(self, obs, actions, log_probs, rewards, values, next_values, terminated, done):
+    def add(
+        self, obs, actions, log_probs, rewards, values, next_values, terminated, done,
+        anchor_weight=None,
+    ):  # fmt: skip
         t = self.step
+        if anchor_weight is not None:
+            self.anchor_weight[t] = anchor_weight
         self.obs[t] = obs
         self.actions[t] = actions
         self.log_probs[t] = log_probs
@@ -179,6 +186,7 @@ class PPO:
         stats = {"actor_loss": 0.0, "value_loss": 0.0, "kl": 0.0, "clip_frac": 0.0}
         if self.anchor is not None:
             stats["anchor_kl"] = 0.0
+            anchor_weight = buf.anchor_weight.flatten()
             with torch.no_grad():  # frozen: its actions on the rollout once per update
                 anchor_mean, anchor_std = self.anchor.act(obs)
         count = 0
@@ -206,7 +214,8 @@ class PPO:
                 surr = torch.min(ratio * a, ratio.clamp(1 - cfg.clip, 1 + cfg.clip) * a)
                 actor_loss = -surr.mean()
                 if self.anchor is not None:
-                    anchor_kl = gaussian_kl(anchor_mean[idx], anchor_std[idx], mean, std).mean()
+                    kl_each = gaussian_kl(anchor_mean[idx], anchor_std[idx], mean, std)
+                    anchor_kl = (anchor_weight[idx] * kl_each).mean()
                     actor_loss = actor_loss + cfg.anchor_kl_coef * anchor_kl
                     stats["anchor_kl"] += anchor_kl.item()
                 if cfg.bounds_coef > 0:

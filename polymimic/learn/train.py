@@ -51,6 +51,10 @@ class PPOTrainer(Trainer):
         seed_offset = self._init_process(env_device(env_cfg), cfg.threads, cfg.seed)
         library = make_library(env_cfg, cfg.clips, cfg.clip_weights)
         self.env = make_env(env_cfg, library, cfg.num_envs, seed=env_cfg.seed + seed_offset)
+        # per clip id: 1 where the KL anchor applies, 0 on cfg.unanchored_clips
+        self.anchored = torch.tensor(
+            [float(c not in cfg.unanchored_clips) for c in cfg.clips], device=self.env.device
+        )
         self.obs_layout = self.env.obs_layout
         obs_dim, act_dim = self.env.obs_dim, self.env.act_dim
         # built on the CPU (the same initial weights for a given seed on any device), then moved
@@ -132,13 +136,17 @@ class PPOTrainer(Trainer):
                 mean, std = actor.act(obs)
                 actions = mean + std * torch.randn_like(mean)
                 logp = gaussian_log_prob(mean, std, actions)
+                anchor_weight = self.anchored[env.clip_ids]  # obs's clips, before any reset
                 next_obs, reward, terminated, truncated, info = env.step(actions)
                 next_values = ppo.value(next_obs)
                 done = terminated | truncated
                 boot_values = next_values.clone()
                 if done.any() and "final_obs" in info:
                     boot_values[done] = ppo.value(info["final_obs"][done])
-                buf.add(obs, actions, logp, reward, values, boot_values, terminated, done)
+                buf.add(
+                    obs, actions, logp, reward, values, boot_values, terminated, done,
+                    anchor_weight,
+                )  # fmt: skip
                 # one host transfer for the three episode statistics
                 r, te, tr = torch.stack(
                     [reward.mean(), terminated.float().mean(), truncated.float().mean()]
