@@ -130,6 +130,19 @@ def _cmd_motions_export(args) -> None:
     print(f"wrote {out}")
 
 
+def _cmd_motions_mirror(args) -> None:
+    from polymimic.dataset import expand_clips, resolve_clip
+    from polymimic.motion.clip import load_clip, save_clip
+    from polymimic.motion.mirror import mirror_clip
+    from polymimic.utils import check_output_dir
+
+    out = check_output_dir(args.out)
+    paths = [resolve_clip(name) for name in expand_clips(args.clips)]  # all refused before work
+    for path in paths:
+        mirrored = mirror_clip(load_clip(path))
+        print(f"wrote {save_clip(mirrored, out / f'{mirrored.name}.npz')}")
+
+
 def _cmd_motions_check(args) -> None:
     from polymimic.motion.quality import check_paths, format_table
 
@@ -207,6 +220,12 @@ def build_parser() -> argparse.ArgumentParser:
         "(default: one bad source writes nothing)",
     )  # fmt: skip
     mi.set_defaults(func=_cmd_motions_import)
+    mm = msub.add_parser(
+        "mirror", help="write the left-right mirror of clips (a data augmentation) as clip files"
+    )
+    mm.add_argument("clips", nargs="+", help="clip names, groups or .npz paths")
+    mm.add_argument("--out", required=True, help="output folder (<name>_mirrored.npz each)")
+    mm.set_defaults(func=_cmd_motions_mirror)
     me = msub.add_parser("export", help="write a clip as an AMASS SMPL-H or SMPL-X npz")
     me.add_argument("clip", help="clip name or .npz path")
     me.add_argument(
