@@ -85,3 +85,55 @@ def test_motions_mirror_writes_the_mirrored_clip_and_refuses_a_bad_name_first(tm
     stand = load_clip(resolve_clip("stand"))
     np.testing.assert_allclose(written.qpos[:, 7:], mirror_hinges(stand.qpos[:, 7:]), atol=1e-12)
     assert written.meta["mirrored_from"] == "stand"
+
+
+def test_the_observation_map_gives_the_observation_of_the_reflected_state():
+    import torch
+
+    from polymimic.env.observations import mirror_obs_map, tracking_obs
+    from polymimic.rotations import quat_to_matrix
+
+    clip = load_clip(resolve_clip("walk_turn_left"))
+    t = torch.tensor([10, 40, 70])  # three states, two future frames each
+    ahead = torch.stack([t + 1, t + 2], dim=1)
+
+    def arr(x):
+        return torch.as_tensor(x, dtype=torch.float64)
+
+    pos, quat = arr(clip.body_pos), arr(clip.body_quat)
+    lin, ang = arr(clip.body_lin_vel), arr(clip.body_ang_vel)
+    reflect, swap = torch.tensor([1.0, -1.0, 1.0], dtype=torch.float64), list(MIRROR_BODY)
+    m_quat = quat[:, swap] * torch.as_tensor(REFLECT_QUAT)
+    original = tracking_obs(
+        pos[t], quat_to_matrix(quat[t]), lin[t], ang[t], pos[ahead], quat[ahead],
+        torch.full((3, 2), 0.1, dtype=torch.float64),
+    )  # fmt: skip
+    m_pos = pos[:, swap] * reflect
+    mirrored = tracking_obs(
+        m_pos[t], quat_to_matrix(m_quat[t]), (lin[:, swap] * reflect)[t],
+        (-ang[:, swap] * reflect)[t],  # a pseudovector
+        m_pos[ahead], m_quat[ahead], torch.full((3, 2), 0.1, dtype=torch.float64),
+    )  # fmt: skip
+    index, sign = mirror_obs_map(2)
+    torch.testing.assert_close(sign.double() * original[:, index], mirrored, atol=1e-9, rtol=0)
+    assert not torch.allclose(original, mirrored, atol=1e-3)  # the map is not the identity
+
+
+def test_the_mirrored_walk_expert_tracks_the_mirrored_walk(tmp_path):
+    """The mirror of a policy tracks the mirror of its clip (physics included: our skeleton
+    is nearly symmetric), where the policy itself falls."""
+    from polymimic.dataset import SHIPPED_EXPERTS
+    from polymimic.eval.core import run_trials
+    from polymimic.motion.clip import save_clip
+    from polymimic.policy.loader import load_policy
+    from polymimic.policy.mirrored import MirroredActor
+
+    expert = load_policy(SHIPPED_EXPERTS / "walk.pt", backend="cpu")
+    path = str(save_clip(mirror_clip(load_clip(resolve_clip("walk"))), tmp_path / "m.npz"))
+    mirrored = MirroredActor(expert.actor, expert.trained_env_config.num_future)
+    own = run_trials(expert.actor, expert.make_env(["walk"]))
+    as_mirror = run_trials(mirrored, expert.make_env([path]))
+    unmirrored = run_trials(expert.actor, expert.make_env([path]))
+    assert float(own.gt_err_max[0]) < 0.1 and float(as_mirror.gt_err_max[0]) < 0.1
+    assert float(as_mirror.gt_err[0]) < float(own.gt_err[0]) + 0.015
+    assert float(unmirrored.gt_err_max[0]) > 0.5  # falls: the mirror is a different motion

@@ -33,6 +33,7 @@ from __future__ import annotations
 import torch
 
 from polymimic import humanoid
+from polymimic.motion.mirror import MIRROR_BODY
 from polymimic.rotations import heading_rotation_inv, quat_to_tan_norm_planes
 
 Tensor = torch.Tensor
@@ -163,3 +164,46 @@ def self_obs(body_pos, body_rotmat, body_lin_vel, body_ang_vel, ground_height=0.
     """(N, 358) self observation; see :func:`tracking_obs`."""
     return tracking_obs(body_pos, body_rotmat, body_lin_vel, body_ang_vel,
                         ground_height=ground_height)  # fmt: skip
+
+
+# ------------------------------------------------------------------------------------------
+# the left-right mirror of an observation
+
+
+def mirror_obs_map(num_future: int) -> tuple[Tensor, Tensor]:
+    """(index, sign), both (obs_dim,): ``sign * obs[..., index]`` is the observation of the
+    left-right mirrored state (:mod:`polymimic.motion.mirror`; reflection M = diag(1, -1, 1)).
+
+    The heading frame of the mirrored state is the mirrored heading frame, so each heading-frame
+    vector of a body goes to the mirror body reflected by M: positions, linear velocities and
+    both 6D axes of every rotation (M R M e_x = M R e_x), the current-frame target axes of
+    ``tgt_rot_rel`` too (R'^T a' = M R^T a). Angular velocities are pseudovectors: -M. Root
+    height and time stay."""
+    index, sign = [0], [1.0]  # root height
+    reflect, pseudo = (1.0, -1.0, 1.0), (-1.0, 1.0, -1.0)
+
+    def vectors(start: int, bodies, per_body: int, s) -> int:
+        """``per_body`` 3-vectors per body of ``bodies`` (their order in the observation)."""
+        slot = {b: k for k, b in enumerate(bodies)}
+        for b in bodies:
+            src = start + 3 * per_body * slot[MIRROR_BODY[b]]
+            for v in range(per_body):
+                index.extend(src + 3 * v + c for c in range(3))
+                sign.extend(s)
+        return start + 3 * per_body * len(bodies)
+
+    everybody, non_root = range(NB), range(1, NB)
+    at = vectors(1, non_root, 1, reflect)  # body_pos
+    at = vectors(at, everybody, 2, reflect)  # body_rot
+    at = vectors(at, everybody, 1, reflect)  # body_lin_vel
+    at = vectors(at, everybody, 1, pseudo)  # body_ang_vel
+    for _ in range(num_future):
+        at = vectors(at, everybody, 1, reflect)  # tgt_pos_rel_root
+        at = vectors(at, everybody, 1, reflect)  # tgt_pos_rel_body
+        at = vectors(at, everybody, 2, reflect)  # tgt_rot
+        at = vectors(at, everybody, 2, reflect)  # tgt_rot_rel
+        index.append(at)  # time
+        sign.append(1.0)
+        at += 1
+    assert at == obs_dim(num_future) == len(index)
+    return torch.tensor(index), torch.tensor(sign)
