@@ -93,7 +93,10 @@ class TrainConfig(RunConfig):
 class DistillConfig(RunConfig):
     """Stage 2: BC warm-up, then DAgger with a share ``dagger_ratio`` of student-driven envs."""
 
-    experts: dict[str, str] = param(factory=dict, doc="clip -> expert checkpoint path")
+    experts: dict[str, str] = param(
+        factory=dict,
+        doc="clip -> expert checkpoint path ('mirror:PATH' for a mirrored clip: PATH's mirror)",
+    )
     horizon: int = param(32, "control steps per env per iteration", ge=1, le=100_000)
     warmup_iterations: int = param(100, "pure BC iterations (all expert-driven)", ge=0)
     dagger_ratio: float = param(0.75, "share of student-driven envs after the warm-up", ge=0, le=1)

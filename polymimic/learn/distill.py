@@ -16,6 +16,7 @@ from pathlib import Path
 import torch
 
 from polymimic.configs import apply_overrides
+from polymimic.dataset import resolve_clip
 from polymimic.env.factory import env_device, make_env, make_library
 from polymimic.errors import UserError
 from polymimic.eval.evaluate import evaluate_actor
@@ -28,9 +29,21 @@ from polymimic.learn.config import (
 )
 from polymimic.learn.ppo import check_finite
 from polymimic.learn.trainer import Schedule, Trainer, to_cpu
+from polymimic.motion.clip import load_clip
 from polymimic.policy.checkpoint import check_obs_layout
 from polymimic.policy.loader import build_actor, env_config_of, load_policy
+from polymimic.policy.mirrored import MirroredActor
 from polymimic.policy.networks import Actor, gaussian_log_prob
+
+MIRRORED = "mirror:"  # an expert "mirror:PATH": the mirror of PATH's policy, for a mirrored clip
+
+
+def mirrored_source(clip: str) -> str:
+    """The clip a mirrored clip (:func:`polymimic.motion.mirror.mirror_clip`) mirrors."""
+    source = load_clip(resolve_clip(clip)).meta.get("mirrored_from")
+    if not source:
+        raise UserError(f"clip '{clip}' is not a mirrored clip (polymimic motions mirror)")
+    return source
 
 
 class ExpertBank:
@@ -46,17 +59,23 @@ class ExpertBank:
 
     @classmethod
     def from_checkpoints(cls, paths: dict[str, str | Path]) -> ExpertBank:
+        """``paths``: clip -> expert checkpoint, or ``mirror:<checkpoint>`` for a mirrored clip
+        (taught by the mirror of the expert of the clip it mirrors)."""
         experts, sims, first = {}, {}, None
-        for clip, path in paths.items():
+        for clip, spec in paths.items():
+            mirrored = isinstance(spec, str) and spec.startswith(MIRRORED)
+            path = spec[len(MIRRORED) :] if mirrored else spec
             if path is None or not Path(path).is_file():
                 raise UserError(f"no expert checkpoint for clip '{clip}' (looked for {path})")
             expert = load_policy(path)
-            if clip not in expert.clips:
-                raise UserError(f"{path}: expert was trained on {expert.clips}, not '{clip}'")
+            taught = mirrored_source(clip) if mirrored else clip
+            if taught not in expert.clips:
+                raise UserError(f"{path}: expert was trained on {expert.clips}, not '{taught}'")
             if first is None:
                 first = expert
             check_obs_layout(expert.obs_layout, first.obs_layout, str(path), f"expert {first.path}")
-            experts[clip] = expert.actor
+            num_future = expert.trained_env_config.num_future
+            experts[clip] = MirroredActor(expert.actor, num_future) if mirrored else expert.actor
             sims[clip] = expert.trained_env_config.sim
         return cls(experts, first.obs_layout, sims)
 

@@ -21,13 +21,21 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from polymimic.configs import Config, apply_overrides, from_dict, merge, param, to_dict
-from polymimic.dataset import PAPER_CLIPS, SHIPPED_EXPERTS, expand_clips, resolve_checkpoint
+from polymimic.dataset import (
+    PAPER_CLIPS,
+    SHIPPED_EXPERTS,
+    expand_clips,
+    resolve_checkpoint,
+    resolve_clip,
+)
 from polymimic.errors import UserError
 from polymimic.eval.core import PerturbedEvalConfig
 from polymimic.eval.evaluate import evaluate_checkpoint
 from polymimic.learn.config import DISTILL_PRESETS, TRAIN_PRESETS, DistillConfig, TrainConfig
-from polymimic.learn.distill import DistillTrainer
+from polymimic.learn.distill import MIRRORED, DistillTrainer
 from polymimic.learn.train import PPOTrainer
+from polymimic.motion.clip import load_clip, save_clip
+from polymimic.motion.mirror import mirror_clip
 from polymimic.policy.checkpoint import slim_checkpoint
 from polymimic.policy.loader import load_policy
 from polymimic.utils import atomic_write
@@ -67,6 +75,13 @@ class PipelinePreset(Config):
     finetune: TrainConfig = param(factory=TrainConfig)
     baseline: bool = param(True, "train the direct-PPO baseline row(s)")
     scratch: TrainConfig = param(factory=TrainConfig)
+    # issue 14's augmentation: the mirror of a valid clip is a valid clip, and the mirror of its
+    # expert tracks it (policy/mirrored.py), so the mirrored half of the data costs no training
+    mirror: bool = param(
+        False,
+        "stages 2-3 also train on the left-right mirror of every training clip, each taught by "
+        "the mirror of its clip's expert; Table 1 still evaluates the clips themselves",
+    )
     long_scratch_samples: int = param(
         0,
         "a second baseline row, seed 0 only: the scratch run trained for this many samples "
@@ -371,6 +386,7 @@ def plan_jobs(
     runs_dir: Path,
     seeds: int,
     expert_jobs: tuple[Job, ...] = (),
+    mirrored: dict[str, str] | None = None,
 ) -> list[Job]:
     """The trainings in the order they start: the missing experts, every seed's chain (its
     distillations after the experts, its fine-tunes after their distillations), then the
@@ -380,6 +396,10 @@ def plan_jobs(
     experts_done = tuple(j.name for j in expert_jobs)
     # as Table 1 prints them, so that a run's config does not name the checkout's location
     experts = {c: _display_path(p) for c, p in expert_paths.items()}
+    # mirrored clip file -> the clip it mirrors: trained beside the clips, by mirrored experts
+    mirrored = mirrored or {}
+    experts |= {m: MIRRORED + experts[source] for m, source in mirrored.items()}
+    clips = (*pp.clips, *mirrored)
     for seed in range(seeds):
         tag = f"seed{seed}"
         distill_jobs = [
@@ -388,7 +408,7 @@ def plan_jobs(
                 "distill",
                 merge(
                     pp.distill,
-                    {"clips": pp.clips, "experts": experts, "dagger_ratio": ratio, "seed": seed},
+                    {"clips": clips, "experts": experts, "dagger_ratio": ratio, "seed": seed},
                 ),
                 runs_dir / tag / f"distill_r{ratio:g}",
                 after=experts_done,
@@ -401,7 +421,7 @@ def plan_jobs(
                 Job(
                     f"finetune_r{ratio:g} {tag}",
                     "finetune",
-                    merge(pp.finetune, {"clips": pp.clips, "seed": seed}),
+                    merge(pp.finetune, {"clips": clips, "seed": seed}),
                     runs_dir / tag / f"finetune_r{ratio:g}",
                     init=dj.run / "checkpoints" / "best.pt",
                     after=(dj.name,),
@@ -420,6 +440,19 @@ def plan_jobs(
             Job(f"scratch seed{seed}", "scratch", scratch, runs_dir / f"seed{seed}" / "scratch")
         )
     return jobs
+
+
+def write_mirrored_clips(clips: tuple[str, ...], folder: Path) -> dict[str, str]:
+    """The left-right mirror of each clip as ``folder/<clip>_mirrored.npz`` (written once; the
+    mirror is deterministic): mirrored clip file -> the clip it mirrors."""
+    folder.mkdir(parents=True, exist_ok=True)
+    out = {}
+    for clip in clips:
+        path = folder / f"{Path(clip).stem}_mirrored.npz"
+        if not path.is_file():
+            save_clip(mirror_clip(load_clip(resolve_clip(clip))), path)
+        out[str(path)] = clip
+    return out
 
 
 def _auto_threads(cores: int, workers: int, ready: int, running: int) -> int:
@@ -522,7 +555,7 @@ def run_pipeline(
     curves: dict[str, dict[str, Path]] = {}
 
     def evaluate_row(ckpt: Path) -> dict:
-        row = _eval_row(evaluate_checkpoint(ckpt, perturbed=perturbed))
+        row = _eval_row(evaluate_checkpoint(ckpt, clips=list(pp.clips), perturbed=perturbed))
         if pp.held_out:  # zero-shot: clips no training of the chain has seen
             row["held_out"] = _eval_row(
                 evaluate_checkpoint(ckpt, clips=list(pp.held_out), perturbed=perturbed)
@@ -555,7 +588,8 @@ def run_pipeline(
         expert_paths[clip] = path
 
     # Stages 2 and 3 and the baseline; each row lands in Table 1 as soon as its training ends
-    planned = plan_jobs(pp, expert_paths, runs_dir, seeds, tuple(expert_jobs))
+    mirrored = write_mirrored_clips(pp.clips, runs_dir / "mirrored_clips") if pp.mirror else {}
+    planned = plan_jobs(pp, expert_paths, runs_dir, seeds, tuple(expert_jobs), mirrored)
     outputs = {}  # job name -> (row name, release slug, plot, curve label)
     for job in expert_jobs:
         clip = job.cfg.clips[0]
@@ -627,7 +661,7 @@ def run_pipeline(
                 end = slim_checkpoint(
                     job.run / "checkpoints" / "last.pt", ckpt.with_name(f"{slug}_end.pt")
                 )
-                last = evaluate_checkpoint(end, perturbed=perturbed)
+                last = evaluate_checkpoint(end, clips=list(pp.clips), perturbed=perturbed)
                 row["end_of_budget"] = _eval_row(last) | {"iteration": last["iteration"]}
             (release_paths(out_dir, slug, job.kind)[1] / ROW_FILE).write_text(
                 json.dumps(row, indent=1)
