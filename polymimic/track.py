@@ -25,7 +25,7 @@ import numpy as np
 import torch
 
 from polymimic import humanoid
-from polymimic.configs import Config, param
+from polymimic.configs import Config, merge, param
 from polymimic.errors import UserError
 from polymimic.eval.core import (
     PerturbedEvalConfig,
@@ -262,6 +262,13 @@ def verdict(take: Take, result: dict | None, limits: TrackLimits = LIMITS) -> tu
 # every clip sampled alike, a new take among the 23 of a leave-out policy got 1/24 of 10 minutes
 # (~50 k samples) and was not learnt, while its warm-started expert needed 0.66 M on its own
 ADAPT_NEW_CLIP_SHARE = 0.5
+# PPO settings of --adapt over the preset's stage 3: measured on the leave-out policy's lost
+# walk_turn_right (results/accad31_leave_out/track/), 1.1 M samples each. Stage 3's actor lr
+# (2e-5) with the KL anchor on every state did not learn the take (0.38 -> 0.12); lr 1e-4
+# without the anchor learnt it (1.00) and forgot the replay (0.73 -> 0.47); lr 1e-4 with the
+# anchor on the replay's states only (unanchored_clips) learnt it (0.38 -> 0.88) and kept the
+# replay (0.728 -> 0.734). A critic fitted for 20 updates is enough for one new clip.
+ADAPT_PPO = {"actor_lr": 1e-4, "critic_warmup_iterations": 20}
 
 
 def adapt_config(
@@ -284,7 +291,7 @@ def adapt_config(
     if not minutes > 0:
         raise UserError(f"--adapt takes minutes > 0, got {minutes}")
     return finetune_config(
-        PIPELINE_PRESETS[preset].finetune,
+        merge(PIPELINE_PRESETS[preset].finetune, {"ppo": ADAPT_PPO}),
         student,
         overrides,
         clips=tuple(clips),

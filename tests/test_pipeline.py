@@ -43,6 +43,51 @@ def test_expert_bank_routes_each_row_to_its_clip_expert(experts):
         torch.testing.assert_close(mean[rows], e.act(obs[rows])[0])
 
 
+def test_a_mirrored_clip_is_labelled_by_the_mirror_of_its_clips_expert(experts, tmp_path):
+    import torch
+
+    from polymimic.learn.pipeline import write_mirrored_clips
+    from polymimic.policy.mirrored import MirroredActor
+
+    (walk_m, source), *_ = write_mirrored_clips(("walk",), tmp_path).items()
+    assert source == "walk" and walk_m.endswith("walk_mirrored.npz")
+    bank = ExpertBank.from_checkpoints(
+        {"walk": experts["walk"], walk_m: f"mirror:{experts['walk']}"}
+    )
+    mirrored = bank.experts[1]
+    assert isinstance(mirrored, MirroredActor) and mirrored.actor is not bank.experts[0]
+    obs = torch.randn(4, mirrored.obs_dim)
+    mean, _ = bank.label(obs, torch.tensor([1, 1, 0, 1]))
+    index, sign = mirrored.obs_index, mirrored.obs_sign
+    want = bank.experts[0].act(sign * obs[:, index])[0][:, mirrored.act_index] * mirrored.act_sign
+    torch.testing.assert_close(mean[[0, 1, 3]], want[[0, 1, 3]])
+    # "mirror:" wants a mirrored clip, and the expert of the clip it mirrors
+    with pytest.raises(UserError, match="'swing' is not a mirrored clip"):
+        ExpertBank.from_checkpoints({"swing": f"mirror:{experts['swing']}"})
+    with pytest.raises(UserError, match=r"trained on \['swing'\], not 'walk'"):
+        ExpertBank.from_checkpoints({walk_m: f"mirror:{experts['swing']}"})
+
+
+def test_pipeline_mirror_adds_each_clips_mirror_to_stages_2_and_3(tmp_path):
+    from polymimic.configs import merge
+    from polymimic.learn.pipeline import PIPELINE_PRESETS, plan_jobs, write_mirrored_clips
+
+    pp = merge(PIPELINE_PRESETS["smoke"], {"mirror": True, "dagger_ratios": (0.5,)})
+    experts = {c: tmp_path / f"{c}.pt" for c in pp.clips}
+    mirrored = write_mirrored_clips(pp.clips, tmp_path / "m")
+    jobs = {j.name: j for j in plan_jobs(pp, experts, tmp_path / "runs", 1, (), mirrored)}
+    distill, finetune = jobs["distill_r0.5 seed0"].cfg, jobs["finetune_r0.5 seed0"].cfg
+    m_walk, m_swing = (str(tmp_path / "m" / f"{c}_mirrored.npz") for c in ("walk", "swing"))
+    assert distill.clips == finetune.clips == ("walk", "swing", m_walk, m_swing)
+    assert distill.experts[m_swing] == "mirror:" + distill.experts["swing"]
+    assert jobs["scratch seed0"].cfg.clips == ("walk", "swing")  # the baseline: the clips only
+    plain = plan_jobs(merge(pp, {"mirror": False}), experts, tmp_path / "runs", 1)
+    assert plain[0].cfg.clips == ("walk", "swing") and set(plain[0].cfg.experts) == {
+        "walk",
+        "swing",
+    }
+
+
 def test_distill_warmup_then_dagger_mix(tmp_path, experts):
     cfg = _smoke_cfg(experts, 0.75)
     cfg.num_envs = 8
