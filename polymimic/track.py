@@ -267,7 +267,9 @@ ADAPT_NEW_CLIP_SHARE = 0.5
 # (2e-5) with the KL anchor on every state did not learn the take (0.38 -> 0.12); lr 1e-4
 # without the anchor learnt it (1.00) and forgot the replay (0.73 -> 0.47); lr 1e-4 with the
 # anchor on the replay's states only (unanchored_clips) learnt it (0.38 -> 0.88) and kept the
-# replay (0.728 -> 0.734). A critic fitted for 20 updates is enough for one new clip.
+# replay (0.728 -> 0.734). On swing_take1 the same learnt the take (0.00 -> 1.00) but cost the
+# replay 0.033; an anchor of 3 kept the replay there and learnt walk_turn_right no more (0.50).
+# A critic fitted for 20 updates is enough for one new clip.
 ADAPT_PPO = {"actor_lr": 1e-4, "critic_warmup_iterations": 20}
 
 

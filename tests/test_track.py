@@ -118,10 +118,9 @@ def test_track_adapt_reports_before_and_after_on_new_and_replayed_clips(
     assert set(report["before"]) == set(report["after"]) == {"stand", "walk"}
     assert set(report["groups"]) == {"new clips (1)", "replay clips (1)"}
     # the run samples the new clip at ADAPT_NEW_CLIP_SHARE (an empty list would be equal shares)
-    weights = json.loads((out / "adapt" / "config.json").read_text())["clip_weights"]
-    assert weights == pytest.approx([ADAPT_NEW_CLIP_SHARE, 1 - ADAPT_NEW_CLIP_SHARE])
-    # and the KL anchor holds the replay's states only
     config = json.loads((out / "adapt" / "config.json").read_text())
+    assert config["clip_weights"] == pytest.approx([ADAPT_NEW_CLIP_SHARE, 1 - ADAPT_NEW_CLIP_SHARE])
+    # and the KL anchor holds the replay's states only
     assert config["unanchored_clips"] == [adapted.clips[0]]
     assert report["summary"]["stop_reason"] == "max_iterations"  # the smoke preset: 2
     assert "after adapting: stand: " in stdout and "replay clips (1)" in stdout

@@ -136,7 +136,8 @@ class PPOTrainer(Trainer):
                 mean, std = actor.act(obs)
                 actions = mean + std * torch.randn_like(mean)
                 logp = gaussian_log_prob(mean, std, actions)
-                anchor_weight = self.anchored[env.clip_ids]  # obs's clips, before any reset
+                # the anchor's weight on obs's clips, read before step's resets change them
+                anchor_weight = None if ppo.anchor is None else self.anchored[env.clip_ids]
                 next_obs, reward, terminated, truncated, info = env.step(actions)
                 next_values = ppo.value(next_obs)
                 done = terminated | truncated
