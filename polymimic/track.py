@@ -271,6 +271,9 @@ ADAPT_NEW_CLIP_SHARE = 0.5
 # replay 0.033; an anchor of 3 kept the replay there and learnt walk_turn_right no more (0.50).
 # A critic fitted for 20 updates is enough for one new clip.
 ADAPT_PPO = {"actor_lr": 1e-4, "critic_warmup_iterations": 20}
+# the issue's bound on what adapting may cost the replay: the adapted checkpoint is the one that
+# tracks the new clips best among those within this of the initial policy on the replay
+ADAPT_REPLAY_TOLERANCE = 0.02
 
 
 def adapt_config(
@@ -285,8 +288,9 @@ def adapt_config(
     pipeline preset's stage-3 settings (``finetune``) from the student's network and env, on
     the cpu backend, with the evaluator's perturbations drawn at every reset; the first
     ``new_clips`` of ``clips`` share ADAPT_NEW_CLIP_SHARE of the episodes and the others (the
-    replay) the rest, and the KL anchor applies on the replay's states only (the new clips'
-    are ``unanchored_clips``); ``overrides`` (``FIELD=VALUE`` of the TrainConfig) win."""
+    replay) the rest, the KL anchor applies on the replay's states only (the new clips' are
+    ``unanchored_clips``) and the best checkpoint keeps the replay within
+    ADAPT_REPLAY_TOLERANCE; ``overrides`` (``FIELD=VALUE`` of the TrainConfig) win."""
     if preset not in PIPELINE_PRESETS:
         known = ", ".join(PIPELINE_PRESETS)
         raise UserError(f"unknown pipeline preset '{preset}' (choose from {known})")
@@ -301,6 +305,7 @@ def adapt_config(
         env={"backend": "cpu", "perturb": dataclasses.asdict(ADAPT_PERTURBATION)},
         clip_weights=_adapt_weights(len(clips), new_clips),
         unanchored_clips=tuple(clips[:new_clips]),
+        replay_tolerance=ADAPT_REPLAY_TOLERANCE if 0 < new_clips < len(clips) else None,
     )
 
 

@@ -70,6 +70,8 @@ def test_values_are_read_as_their_fields_type():
         ("clip_weights=1,2", r"clip_weights: one weight >= 0 per clip \(1, not all 0\), got 2"),
         ("clip_weights=0", r"clip_weights: one weight >= 0 per clip"),
         ("unanchored_clips=crawl", r"unanchored_clips: not among the run's clips: crawl"),
+        ("replay_tolerance=0.02", r"replay_tolerance: needs unanchored_clips"),
+        ("replay_tolerance=-1", r"replay_tolerance: -1.0 is out of range"),
         ("target_gt_err=nan", r"expected a number, got nan"),
         ("no_equals_sign", r"FIELD=VALUE"),
     ],

@@ -18,6 +18,7 @@ from polymimic.motion.clip import clip_from_qpos, forward_kinematics
 from polymimic.policy.loader import load_policy
 from polymimic.track import (
     ADAPT_NEW_CLIP_SHARE,
+    ADAPT_REPLAY_TOLERANCE,
     LIMITS,
     longest_run,
     trackability,
@@ -122,6 +123,9 @@ def test_track_adapt_reports_before_and_after_on_new_and_replayed_clips(
     assert config["clip_weights"] == pytest.approx([ADAPT_NEW_CLIP_SHARE, 1 - ADAPT_NEW_CLIP_SHARE])
     # and the KL anchor holds the replay's states only
     assert config["unanchored_clips"] == [adapted.clips[0]]
+    # and its best keeps the replay within the tolerance of the policy's own start on it
+    assert config["replay_tolerance"] == ADAPT_REPLAY_TOLERANCE
+    assert 0.0 <= report["summary"]["replay_reference"] <= 1.0
     assert report["summary"]["stop_reason"] == "max_iterations"  # the smoke preset: 2
     assert "after adapting: stand: " in stdout and "replay clips (1)" in stdout
     # a second adaptation into the same folder is refused before any work, as are bad settings

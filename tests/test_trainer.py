@@ -1,6 +1,7 @@
 """The trainer skeleton shared by PPO and distillation: logs, resume, budgets, progress bar."""
 
 import csv
+from types import SimpleNamespace
 
 import pytest
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
@@ -131,3 +132,31 @@ def test_stop_rule_order_and_success_only_on_evaluation_iterations():
     assert unlimited.stop_reason(9, 10**9, 1e9, solved) is None  # 0: no budget, no success rule
     assert unlimited.evaluates(5) and unlimited.evaluates(10) and not unlimited.evaluates(7)
     assert Schedule(12, 5, 5).evaluates(12)  # the last iteration is always evaluated
+
+
+def test_the_replay_guard_ranks_new_clips_only_among_checkpoints_that_kept_the_replay():
+    cfg = make_config("tiny", clips=("walk", "swing", "crawl"), unanchored_clips=("walk",))
+    cfg.replay_tolerance = 0.02
+    run = SimpleNamespace(cfg=cfg, replay_reference=0.75)  # the initial policy's replay success
+    run.group_success = lambda ev: PPOTrainer.group_success(run, ev)
+
+    def key(walk: float, swing: float, crawl: float) -> tuple:
+        cells = {"walk": walk, "swing": swing, "crawl": crawl}
+        clips = {n: {"robust_success": r, "success": r == 1.0} for n, r in cells.items()}
+        return PPOTrainer.selection_key(run, {"success": 1.0, "gt_err": 0.05, "clips": clips})
+
+    assert run.group_success(
+        {
+            "clips": {
+                "walk": {"success": True},
+                "swing": {"success": False},
+                "crawl": {"success": True},
+            }
+        }
+    ) == (1.0, 0.5)  # nominal success where no trials ran
+    # the new clip learnt at the replay's expense loses to a partial one that kept the replay
+    assert key(1.0, 0.5, 0.9) < key(0.5, 0.75, 0.75)
+    # within the tolerance (0.74 >= 0.75 - 0.02) the new clip decides, then the replay
+    assert key(0.5, 0.75, 0.75) < key(0.75, 0.75, 0.73) < key(0.75, 0.8, 0.8)
+    # while none kept it, the one that kept most of it leads
+    assert key(1.0, 0.5, 0.5) < key(0.0, 0.6, 0.6) < key(0.0, 0.5, 0.98)

@@ -79,6 +79,15 @@ class TrainConfig(RunConfig):
     unanchored_clips: tuple[str, ...] = param(
         (), "clips (of clips) on whose states ppo.anchor_kl_coef's KL penalty is not applied"
     )
+    # --adapt: a checkpoint that learnt the new clips by forgetting the others is no adaptation
+    replay_tolerance: float | None = param(
+        None,
+        "with unanchored_clips: the best checkpoint is the one with the highest success on "
+        "them among those whose success on the other clips (robust, with eval_trials) is at "
+        "most this below the initial policy's (None: every clip ranks alike)",
+        ge=0,
+        le=1,
+    )
     ppo: PPOConfig = param(factory=PPOConfig)
 
     def check(self) -> None:
@@ -86,6 +95,13 @@ class TrainConfig(RunConfig):
         if stray := [c for c in self.unanchored_clips if c not in self.clips]:
             raise UserError(
                 f"TrainConfig.unanchored_clips: not among the run's clips: {', '.join(stray)}"
+            )
+        if self.replay_tolerance is not None and not 0 < len(self.unanchored_clips) < len(
+            set(self.clips)
+        ):
+            raise UserError(
+                "TrainConfig.replay_tolerance: needs unanchored_clips (the new clips) and at "
+                "least one other clip (the replay)"
             )
 
 

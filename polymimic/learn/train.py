@@ -55,6 +55,8 @@ class PPOTrainer(Trainer):
         self.anchored = torch.tensor(
             [float(c not in cfg.unanchored_clips) for c in cfg.clips], device=self.env.device
         )
+        # cfg.replay_tolerance: the initial policy's success on the replay (measured at the start)
+        self.replay_reference: float | None = None
         self.obs_layout = self.env.obs_layout
         obs_dim, act_dim = self.env.obs_dim, self.env.act_dim
         # built on the CPU (the same initial weights for a given seed on any device), then moved
@@ -110,6 +112,7 @@ class PPOTrainer(Trainer):
         self.actor.load_state_dict(state["actor"])
         self.critic.load_state_dict(state["critic"])
         self.ppo.load_state_dict(state["ppo"])
+        self.replay_reference = state.get("replay_reference")
 
     def payload(self) -> dict:
         return {
@@ -122,6 +125,9 @@ class PPOTrainer(Trainer):
             "actor": to_cpu(self.actor.state_dict()),
             "critic": to_cpu(self.critic.state_dict()),
             "ppo": to_cpu(self.ppo.state_dict()),
+            **(
+                {} if self.replay_reference is None else {"replay_reference": self.replay_reference}
+            ),
         }
 
     # ---------------------------------------------------------------- loop
@@ -168,6 +174,27 @@ class PPOTrainer(Trainer):
             self.actor, env_config_of(self.cfg), self.cfg.clips, trials=self.cfg.eval_trials
         )
 
+    def group_success(self, ev: dict) -> tuple[float, float]:
+        """Mean success (robust where the evaluation ran trials) on cfg.unanchored_clips (the
+        new clips) and on the others (the replay)."""
+        new = set(self.cfg.unanchored_clips)
+
+        def mean(names: list[str]) -> float:
+            cells = [ev["clips"][n] for n in names]
+            return sum(float(c.get("robust_success", c["success"])) for c in cells) / len(cells)
+
+        clips = list(dict.fromkeys(self.cfg.clips))
+        return mean([c for c in clips if c in new]), mean([c for c in clips if c not in new])
+
+    def selection_key(self, ev: dict) -> tuple | None:
+        # cfg.replay_tolerance: the new clips' success decides among the checkpoints that kept
+        # the replay; while none has, the one that kept most of it leads
+        if self.cfg.replay_tolerance is None:
+            return None
+        new, replay = self.group_success(ev)
+        kept = replay >= self.replay_reference - self.cfg.replay_tolerance - 1e-9
+        return (kept, new if kept else replay, replay, ev["success"], -ev["gt_err"])
+
     def is_best_candidate(self) -> bool:
         # before the first actor update the actor is still the initial policy: not a candidate
         return self.ppo.num_updates > self.cfg.ppo.critic_warmup_iterations
@@ -190,4 +217,9 @@ class PPOTrainer(Trainer):
         self.buffer = RolloutBuffer(
             cfg.ppo.horizon, cfg.num_envs, self.env.obs_dim, self.env.act_dim, device=self.device
         )
+        if cfg.replay_tolerance is not None and self.replay_reference is None and self.main:
+            self.replay_reference = self.group_success(self.evaluate())[1]
         return super().train()
+
+    def summary_extras(self) -> dict:
+        return {} if self.replay_reference is None else {"replay_reference": self.replay_reference}

@@ -244,6 +244,15 @@ class Trainer:
         """Whether the policy evaluated now may become the run's best."""
         return True
 
+    def summary_extras(self) -> dict:
+        """A subclass's entries of ``summary.json`` beyond the counters and the best."""
+        return {}
+
+    def selection_key(self, ev: dict) -> tuple | None:
+        """A subclass's own ranking of evaluations for the best checkpoint (the higher key
+        wins; kept in ``best["rank"]``), or None for :func:`improves`'."""
+        return None
+
     # ---------------------------------------------------------------- run folder
     def _resume_state(self, resume: bool) -> dict | None:
         """``checkpoints/last.pt`` to continue from; refuses a fresh start over a checkpoint."""
@@ -338,6 +347,7 @@ class Trainer:
             "success": ev["success"],
             "gt_err": ev["gt_err"],
             **({"robust_success": ev["robust_success"]} if "robust_success" in ev else {}),
+            **({"rank": list(key)} if (key := self.selection_key(ev)) is not None else {}),
         }
         try:
             self.save("best.pt")
@@ -356,9 +366,15 @@ class Trainer:
             row["eval_robust_success"] = ev["robust_success"]
         for name, c in ev["clips"].items():
             self.tb.add_scalar(f"eval_clip/{name}_gt_err", c["gt_err"], self.iteration)
-        if (final and self.best is None) or (self.is_best_candidate() and improves(ev, self.best)):
+        if (final and self.best is None) or (self.is_best_candidate() and self._improves(ev)):
             self._record_best(ev)
         return ev
+
+    def _improves(self, ev: dict) -> bool:
+        key = self.selection_key(ev)
+        if key is None:
+            return improves(ev, self.best)
+        return self.best is None or "rank" not in self.best or key > tuple(self.best["rank"])
 
     def _sim_divergences(self) -> int:
         """Envs the simulator has reported diverged (and reset) so far, summed over ranks."""
@@ -443,6 +459,7 @@ class Trainer:
             "wall_s": round(self.wall, 1),
             "world_size": world,
             "best": self.best,
+            **self.summary_extras(),
         }
         if diverged:
             summary["diverged"] = diverged
