@@ -1,5 +1,6 @@
 """`polymimic track`: import, check, verdict, --adapt, bad input; the trackability limits."""
 
+import csv
 import json
 import os
 import subprocess
@@ -126,6 +127,8 @@ def test_track_adapt_reports_before_and_after_on_new_and_replayed_clips(
     # and its best keeps the replay within the tolerance of the policy's own start on it
     assert config["replay_tolerance"] == ADAPT_REPLAY_TOLERANCE
     assert 0.0 <= report["summary"]["replay_reference"] <= 1.0
+    with open(out / "adapt" / "metrics.csv") as f:
+        assert {"eval_new_success", "eval_replay_success"} <= set(next(csv.reader(f)))
     assert report["summary"]["stop_reason"] == "max_iterations"  # the smoke preset: 2
     assert "after adapting: stand: " in stdout and "replay clips (1)" in stdout
     # a second adaptation into the same folder is refused before any work, as are bad settings

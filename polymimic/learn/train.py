@@ -221,5 +221,13 @@ class PPOTrainer(Trainer):
             self.replay_reference = self.group_success(self.evaluate())[1]
         return super().train()
 
+    def eval_columns(self, ev: dict | None) -> dict:
+        if self.cfg.replay_tolerance is None:
+            return {}
+        if ev is None:
+            return {"eval_new_success": "", "eval_replay_success": ""}
+        new, replay = self.group_success(ev)
+        return {"eval_new_success": round(new, 6), "eval_replay_success": round(replay, 6)}
+
     def summary_extras(self) -> dict:
         return {} if self.replay_reference is None else {"replay_reference": self.replay_reference}

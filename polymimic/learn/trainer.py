@@ -244,6 +244,11 @@ class Trainer:
         """Whether the policy evaluated now may become the run's best."""
         return True
 
+    def eval_columns(self, ev: dict | None) -> dict:
+        """A subclass's metrics columns of an evaluation (``ev`` None: their blank cells, in
+        the rows without one)."""
+        return {}
+
     def summary_extras(self) -> dict:
         """A subclass's entries of ``summary.json`` beyond the counters and the best."""
         return {}
@@ -364,6 +369,7 @@ class Trainer:
         row.update(eval_success=ev["success"], eval_gt_err=round(ev["gt_err"], 5))
         if "robust_success" in ev:  # the perturbed evaluation (cfg.eval_trials > 0)
             row["eval_robust_success"] = ev["robust_success"]
+        row.update(self.eval_columns(ev))
         for name, c in ev["clips"].items():
             self.tb.add_scalar(f"eval_clip/{name}_gt_err", c["gt_err"], self.iteration)
         if (final and self.best is None) or (self.is_best_candidate() and self._improves(ev)):
@@ -426,6 +432,7 @@ class Trainer:
                 "eval_success": "",  # filled on evaluation iterations (fixes the CSV header)
                 "eval_gt_err": "",
                 **({"eval_robust_success": ""} if self.cfg.eval_trials else {}),
+                **self.eval_columns(None),
             }
             if self.main:
                 try:
