@@ -360,3 +360,46 @@ def test_a_job_that_starts_alone_gets_every_core():
     assert _auto_threads(cores=2, workers=2, ready=1, running=1) == 1
     assert _auto_threads(cores=16, workers=3, ready=4, running=0) == 5
     assert _auto_threads(cores=1, workers=2, ready=2, running=0) == 1
+
+
+def test_the_long_baseline_continues_seed_0s_run_instead_of_training_its_samples_again(
+    tmp_path, capsys
+):
+    from polymimic.configs import merge
+    from polymimic.learn.pipeline import PIPELINE_PRESETS, Job, plan_jobs, run_job
+
+    per_iteration = 8 * 4  # the smoke preset: 8 envs x horizon 4
+    pp = merge(
+        PIPELINE_PRESETS["smoke"],
+        {
+            "dagger_ratios": (0.5,),
+            "scratch": {"max_samples": 2 * per_iteration, "max_iterations": 50},
+            "long_scratch_samples": 4 * per_iteration,
+        },
+    )
+    experts = {c: tmp_path / f"{c}.pt" for c in pp.clips}
+    jobs = plan_jobs(pp, experts, tmp_path / "runs", 2)
+    baselines = [j.name for j in jobs if j.kind == "scratch"]
+    assert baselines == ["scratch seed0", "scratch_long seed0", "scratch seed1"]
+    first, long = jobs[-3], jobs[-2]
+    assert long.after == (first.name,) and long.continues == first.run
+    assert merge(long.cfg, {"max_samples": first.cfg.max_samples}) == first.cfg
+
+    short = run_job(first)
+    assert (short["stop_reason"], short["samples"]) == ("max_samples", 2 * per_iteration)
+    longer = run_job(long)
+    assert (longer["stop_reason"], longer["samples"]) == ("max_samples", 4 * per_iteration)
+    assert "continues" in capsys.readouterr().out
+    # the first two iterations were not trained again: they are the seed-0 run's own rows
+    with open(first.run / "metrics.csv") as f:
+        shared = [r["wall_s"] for r in csv.DictReader(f)]
+    with open(long.run / "metrics.csv") as f:
+        walls = [r["wall_s"] for r in csv.DictReader(f)]
+    assert len(shared) == 2 and walls[:2] == shared and len(walls) == 4
+    assert json.loads((first.run / "summary.json").read_text()) == short  # left as it was
+    assert json.loads((long.run / "config.json").read_text())["max_samples"] == 4 * per_iteration
+
+    # without the seed-0 run on this machine (a released row keeps no last.pt): from the start
+    alone = Job(long.name, "scratch", long.cfg, tmp_path / "alone", continues=tmp_path / "gone")
+    assert run_job(alone)["samples"] == 4 * per_iteration
+    assert "training from the start" in capsys.readouterr().out

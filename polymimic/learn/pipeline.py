@@ -338,6 +338,9 @@ class Job:
     run: Path
     init: Path | None = None  # finetune: the student checkpoint; expert: its warm start
     after: tuple[str, ...] = ()  # the jobs that must finish first
+    # a finished run of the same configuration but a smaller max_samples: this run copies it
+    # and trains on to its own budget (the long baseline continues the seed-0 one)
+    continues: Path | None = None
 
 
 def _apply_threads(job: Job, threads: int) -> None:
@@ -352,6 +355,9 @@ def run_job(job: Job, threads: int = 0, show_progress: bool = False) -> dict:
     status = _run_status(job.run, job.cfg)
     if status == "done":
         return _finished(job, json.loads((job.run / "summary.json").read_text()))
+    overrides = None
+    if status == "new" and job.continues is not None and _continue_from(job):
+        status, overrides = "partial", [f"max_samples={job.cfg.max_samples}"]
     resume = status == "partial"
     if job.kind == "distill":
         trainer = DistillTrainer(
@@ -365,8 +371,32 @@ def run_job(job: Job, threads: int = 0, show_progress: bool = False) -> dict:
             init_checkpoint=None if resume else job.init,
             kind=job.kind,
             show_progress=show_progress,
+            overrides=overrides,
         )
     return _finished(job, trainer.train())
+
+
+def _continue_from(job: Job) -> bool:
+    """Make ``job.run`` a copy of the finished run ``job.continues`` (summary.json left out, so
+    that it resumes from its last.pt): the samples they share are trained once. False, with a
+    line why, where that run is not on this machine (a released row keeps no last.pt), did not
+    end at its sample budget or was made with another configuration; the job then trains from
+    the start."""
+    src = job.continues
+    if not ((src / "summary.json").is_file() and (src / "checkpoints" / "last.pt").is_file()):
+        print(f"[pipeline] {job.name}: no finished {src} here; training from the start")
+        return False
+    if json.loads((src / "summary.json").read_text()).get("stop_reason") != "max_samples":
+        print(f"[pipeline] {job.name}: {src} did not stop at its sample budget; from the start")
+        return False
+    stored = to_dict(from_dict(type(job.cfg), json.loads((src / "config.json").read_text())))
+    wanted = to_dict(merge(job.cfg, {"max_samples": stored["max_samples"]}))
+    if _comparable(stored) != _comparable(wanted):
+        print(f"[pipeline] {job.name}: {src} has another configuration; training from the start")
+        return False
+    shutil.copytree(src, job.run, ignore=shutil.ignore_patterns("summary.json"))
+    print(f"[pipeline] {job.name}: continues {src} ({stored['max_samples']} samples)")
+    return True
 
 
 def _finished(job: Job, summary: dict) -> dict:
@@ -390,8 +420,9 @@ def plan_jobs(
 ) -> list[Job]:
     """The trainings in the order they start: the missing experts, every seed's chain (its
     distillations after the experts, its fine-tunes after their distillations), then the
-    baselines, longest first. With two jobs at a time the chain's rows land first and the
-    baselines then run side by side (the long one beside the others)."""
+    baselines: seed 0's, the long one (which continues seed 0's run), the other seeds'. With
+    two jobs at a time the chain's rows land first and the long baseline then trains beside
+    the other seeds'."""
     jobs: list[Job] = list(expert_jobs)
     experts_done = tuple(j.name for j in expert_jobs)
     # as Table 1 prints them, so that a run's config does not name the checkout's location
@@ -429,17 +460,29 @@ def plan_jobs(
             )
     if not pp.baseline:
         return jobs
+    scratch_jobs = [
+        Job(
+            f"scratch seed{seed}",
+            "scratch",
+            merge(pp.scratch, {"clips": pp.clips, "seed": seed}),
+            runs_dir / f"seed{seed}" / "scratch",
+        )
+        for seed in range(seeds)
+    ]
+    jobs.append(scratch_jobs[0])
     if pp.long_scratch_samples:
-        long = merge(
-            pp.scratch, {"clips": pp.clips, "seed": 0, "max_samples": pp.long_scratch_samples}
-        )
-        jobs.append(Job("scratch_long seed0", "scratch", long, runs_dir / "seed0" / "scratch_long"))
-    for seed in range(seeds):
-        scratch = merge(pp.scratch, {"clips": pp.clips, "seed": seed})
+        # the same run as seed 0's baseline, trained on: its first samples are seed 0's row,
+        # bit for bit (no schedule depends on the budget), so it continues that run
+        first = scratch_jobs[0]
+        long = merge(first.cfg, {"max_samples": pp.long_scratch_samples})
+        run = runs_dir / "seed0" / "scratch_long"
+        shorter = 0 < first.cfg.max_samples < pp.long_scratch_samples
+        continues = first.run if shorter else None
+        after = (first.name,) if continues else ()
         jobs.append(
-            Job(f"scratch seed{seed}", "scratch", scratch, runs_dir / f"seed{seed}" / "scratch")
+            Job("scratch_long seed0", "scratch", long, run, after=after, continues=continues)
         )
-    return jobs
+    return jobs + scratch_jobs[1:]
 
 
 def write_mirrored_clips(clips: tuple[str, ...], folder: Path) -> dict[str, str]:
