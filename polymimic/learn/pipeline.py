@@ -84,8 +84,8 @@ class PipelinePreset(Config):
     )
     long_scratch_samples: int = param(
         0,
-        "a second baseline row, seed 0 only: the scratch run trained for this many samples "
-        "(0: none), to see whether direct PPO gets there at all given more",
+        "a second baseline row, seed 0 only: the scratch run trained on to this many samples "
+        "(0: none; it continues seed 0's run), to see whether direct PPO gets there at all",
         ge=0,
     )
 
