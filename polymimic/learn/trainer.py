@@ -196,7 +196,8 @@ class Trainer:
     ``device`` and its networks, calls ``_resume`` when resuming, and ``_open_run_folder`` last.
     It implements what differs: ``schedule``, ``samples_per_rank_iteration``,
     ``progress_label``, ``iterate``, ``payload``, ``restore``, ``evaluate`` and, where not every
-    evaluation may become the best, ``is_best_candidate``.
+    evaluation may become the best, ``is_best_candidate``; where it ranks evaluations its own
+    way, ``selection_key`` (with ``eval_columns`` and ``summary_extras`` to log what it used).
     """
 
     bar_metrics: dict[str, str] = {}  # progress-bar label -> metrics-row key
