@@ -262,15 +262,17 @@ def verdict(take: Take, result: dict | None, limits: TrackLimits = LIMITS) -> tu
 # every clip sampled alike, a new take among the 23 of a leave-out policy got 1/24 of 10 minutes
 # (~50 k samples) and was not learnt, while its warm-started expert needed 0.66 M on its own
 ADAPT_NEW_CLIP_SHARE = 0.5
-# PPO settings of --adapt over the preset's stage 3: measured on the leave-out policy's lost
-# walk_turn_right (results/accad31_leave_out/track/), 1.1 M samples each. Stage 3's actor lr
-# (2e-5) with the KL anchor on every state did not learn the take (0.38 -> 0.12); lr 1e-4
-# without the anchor learnt it (1.00) and forgot the replay (0.73 -> 0.47); lr 1e-4 with the
-# anchor on the replay's states only (unanchored_clips) learnt it (0.38 -> 0.88) and kept the
-# replay (0.728 -> 0.734). On swing_take1 the same learnt the take (0.00 -> 1.00) but cost the
-# replay 0.033; an anchor of 3 kept the replay there and learnt walk_turn_right no more (0.50).
+# PPO settings of --adapt over the preset's stage 3, measured on two lost takes of the leave-out
+# policy (walk_turn_right, swing_take1; results/accad31_leave_out/track/), 1.1 M samples each.
+# Stage 3's actor lr (2e-5) with the KL anchor on every state did not learn walk_turn_right
+# (0.38 -> 0.12); lr 1e-4 without an anchor learnt it (1.00) and forgot the replay (0.73 ->
+# 0.47). lr 1e-4 with the anchor on the replay's states only (unanchored_clips), weight 1:
+# walk_turn_right 0.88 with the replay kept (+0.005), swing_take1 1.00 with the replay -0.033.
+# With the replay guard below, weight 2: swing_take1 0.88 (+0.005), walk_turn_right 0.62
+# (+0.000); weight 1.5: swing_take1 1.00 (-0.011), walk_turn_right 0.62 (+0.016). No weight
+# tracked both; 1.5 with the guard is the one that never cost the replay more than 0.02.
 # A critic fitted for 20 updates is enough for one new clip.
-ADAPT_PPO = {"actor_lr": 1e-4, "critic_warmup_iterations": 20}
+ADAPT_PPO = {"actor_lr": 1e-4, "critic_warmup_iterations": 20, "anchor_kl_coef": 1.5}
 # the issue's bound on what adapting may cost the replay: the adapted checkpoint is the one that
 # tracks the new clips best among those within this of the initial policy on the replay
 ADAPT_REPLAY_TOLERANCE = 0.02
