@@ -3,6 +3,7 @@
 import csv
 import json
 import shutil
+from pathlib import Path
 
 import pytest
 
@@ -383,12 +384,18 @@ def test_the_long_baseline_continues_seed_0s_run_instead_of_training_its_samples
     assert baselines == ["scratch seed0", "scratch_long seed0", "scratch seed1"]
     first, long = jobs[-3], jobs[-2]
     assert long.after == (first.name,) and long.continues == first.run
+    # with two lanes the longest paths start first; the rest keeps its order
+    parallel = plan_jobs(pp, experts, tmp_path / "runs", 2, workers=2)
+    assert [j.name for j in parallel] == baselines + [j.name for j in jobs[:-3]]
     assert merge(long.cfg, {"max_samples": first.cfg.max_samples}) == first.cfg
 
     short = run_job(first)
     assert (short["stop_reason"], short["samples"]) == ("max_samples", 2 * per_iteration)
-    longer = run_job(long)
+    longer = run_job(long, threads=1)  # a resume: it takes this invocation's threads
     assert (longer["stop_reason"], longer["samples"]) == ("max_samples", 4 * per_iteration)
+    resumed_cfg = json.loads((long.run / "config.json").read_text())
+    assert (resumed_cfg["threads"], resumed_cfg["env"]["sim"]["nthread"]) == (1, 1)
+    assert json.loads((first.run / "config.json").read_text())["threads"] == 0
     assert "continues" in capsys.readouterr().out
     # the first two iterations were not trained again: they are the seed-0 run's own rows
     with open(first.run / "metrics.csv") as f:
@@ -403,3 +410,20 @@ def test_the_long_baseline_continues_seed_0s_run_instead_of_training_its_samples
     alone = Job(long.name, "scratch", long.cfg, tmp_path / "alone", continues=tmp_path / "gone")
     assert run_job(alone)["samples"] == 4 * per_iteration
     assert "training from the start" in capsys.readouterr().out
+
+
+def test_simulated_wall_follows_the_schedule_and_the_long_path_first_is_shorter():
+    from polymimic.learn.pipeline import Job, simulated_wall
+
+    def job(name, after=()):
+        return Job(name, "scratch", None, Path(name), after=after)
+
+    seconds = {"a": 10.0, "b": 10.0, "c": 5.0, "d": 5.0}
+    chain_first = [job("a"), job("b", ("a",)), job("c"), job("d")]
+    # a and c start; d when c ends (5); b when a ends (10); b ends at 20
+    assert simulated_wall(chain_first, seconds, workers=2) == 20.0
+    # c and d first leave a-then-b alone on one lane: 5 + 10 + 10
+    assert simulated_wall(chain_first[2:] + chain_first[:2], seconds, workers=2) == 25.0
+    assert simulated_wall(chain_first, seconds, workers=1) == 30.0
+    with pytest.raises(ValueError, match="not in the plan"):
+        simulated_wall([job("b", ("a",))], seconds, workers=2)

@@ -355,13 +355,19 @@ def run_job(job: Job, threads: int = 0, show_progress: bool = False) -> dict:
     status = _run_status(job.run, job.cfg)
     if status == "done":
         return _finished(job, json.loads((job.run / "summary.json").read_text()))
-    overrides = None
+    overrides = []
     if status == "new" and job.continues is not None and _continue_from(job):
         status, overrides = "partial", [f"max_samples={job.cfg.max_samples}"]
     resume = status == "partial"
+    if resume and threads:  # this invocation's cores, not the interrupted one's
+        overrides += [f"threads={threads}", f"env.sim.nthread={threads}"]
     if job.kind == "distill":
         trainer = DistillTrainer(
-            None if resume else job.cfg, job.run, show_progress=show_progress, resume=resume
+            None if resume else job.cfg,
+            job.run,
+            show_progress=show_progress,
+            resume=resume,
+            overrides=overrides,
         )
     else:
         trainer = PPOTrainer(
@@ -417,12 +423,18 @@ def plan_jobs(
     seeds: int,
     expert_jobs: tuple[Job, ...] = (),
     mirrored: dict[str, str] | None = None,
+    workers: int = 1,
 ) -> list[Job]:
     """The trainings in the order they start: the missing experts, every seed's chain (its
     distillations after the experts, its fine-tunes after their distillations), then the
-    baselines: seed 0's, the long one (which continues seed 0's run), the other seeds'. With
-    two jobs at a time the chain's rows land first and the long baseline then trains beside
-    the other seeds'."""
+    baselines: seed 0's, the long one (which continues seed 0's run), the other seeds'.
+
+    With ``workers`` > 1 the baselines go first: they are the longest paths of the plan (seed
+    0's and the long one in sequence, 33 M samples on one lane for the robust preset), and
+    started last they leave the other lanes idle at the end. benchmarks/pipeline_wall.py
+    (:func:`simulated_wall` with durations measured on the 2-core machine): 8.8 h for the
+    robust preset's three seeds with the chain first, 7.9 h with the baselines first; the
+    chain's rows then land from about 4 h on instead of from 18 min."""
     jobs: list[Job] = list(expert_jobs)
     experts_done = tuple(j.name for j in expert_jobs)
     # as Table 1 prints them, so that a run's config does not name the checkout's location
@@ -469,7 +481,6 @@ def plan_jobs(
         )
         for seed in range(seeds)
     ]
-    jobs.append(scratch_jobs[0])
     if pp.long_scratch_samples:
         # the same run as seed 0's baseline, trained on: its first samples are seed 0's row,
         # bit for bit (no schedule depends on the budget), so it continues that run
@@ -479,10 +490,33 @@ def plan_jobs(
         shorter = 0 < first.cfg.max_samples < pp.long_scratch_samples
         continues = first.run if shorter else None
         after = (first.name,) if continues else ()
-        jobs.append(
-            Job("scratch_long seed0", "scratch", long, run, after=after, continues=continues)
+        scratch_jobs.insert(
+            1, Job("scratch_long seed0", "scratch", long, run, after=after, continues=continues)
         )
-    return jobs + scratch_jobs[1:]
+    return scratch_jobs + jobs if workers > 1 else jobs + scratch_jobs
+
+
+def ready_jobs(pending: list[Job], finished: set[str]) -> list[Job]:
+    """The pending jobs whose prerequisites have finished, in plan order (the order they
+    start in)."""
+    return [j for j in pending if all(a in finished for a in j.after)]
+
+
+def simulated_wall(jobs: list[Job], seconds: dict[str, float], workers: int) -> float:
+    """Wall seconds of :func:`_run_jobs`'s schedule when job ``name`` takes ``seconds[name]``
+    (evaluations between jobs and thread counts left out): for estimates of a whole plan
+    from measured job durations."""
+    t, pending, finished, ends = 0.0, list(jobs), set(), {}
+    while pending or ends:
+        for job in ready_jobs(pending, finished)[: workers - len(ends)]:
+            pending.remove(job)
+            ends[job.name] = t + seconds[job.name]
+        if not ends:
+            raise ValueError(f"jobs wait for jobs that are not in the plan: {pending}")
+        name = min(ends, key=ends.get)
+        t = ends.pop(name)
+        finished.add(name)
+    return t
 
 
 def write_mirrored_clips(clips: tuple[str, ...], folder: Path) -> dict[str, str]:
@@ -529,7 +563,7 @@ def _run_jobs(
     ctx = multiprocessing.get_context("spawn")
     with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
         while pending or running:
-            ready = [j for j in pending if all(a in finished for a in j.after)]
+            ready = ready_jobs(pending, finished)
             for job in ready:
                 if len(running) >= workers:
                     break
@@ -632,7 +666,9 @@ def run_pipeline(
 
     # Stages 2 and 3 and the baseline; each row lands in Table 1 as soon as its training ends
     mirrored = write_mirrored_clips(pp.clips, runs_dir / "mirrored_clips") if pp.mirror else {}
-    planned = plan_jobs(pp, expert_paths, runs_dir, seeds, tuple(expert_jobs), mirrored)
+    planned = plan_jobs(
+        pp, expert_paths, runs_dir, seeds, tuple(expert_jobs), mirrored, workers=jobs
+    )
     outputs = {}  # job name -> (row name, release slug, plot, curve label)
     for job in expert_jobs:
         clip = job.cfg.clips[0]
