@@ -11,15 +11,18 @@ import torch
 from polymimic.cli import main
 from polymimic.dataset import SHIPPED_EXPERTS
 from polymimic.env import perturb as P
+from polymimic.env.factory import make_library
 from polymimic.env.tracking import TrackingEnv, TrackingEnvConfig
 from polymimic.errors import UserError
 from polymimic.eval.core import (
     PerturbedEvalConfig,
+    TrialPlan,
     run_trials,
     set_up_trials,
     summarize_trials,
     trial_clip_ids,
 )
+from polymimic.eval.evaluate import _evaluate, format_results
 from polymimic.learn.pipeline import write_table
 from polymimic.policy.loader import load_policy
 from polymimic.rotations import quat_to_matrix
@@ -255,3 +258,25 @@ def test_trainer_row_and_table_gain_robust_success(tmp_path):
     md = (tmp_path / "t" / "table1.md").read_text()
     assert "Robust success, 4 trials per clip" in md and "| 0.7500 |" in md
     assert next(csv.DictReader(open(tmp_path / "t" / "table1.csv")))["robust_success"] == "0.75"
+
+
+def test_every_failed_trial_is_listed_with_its_start_and_perturbation(capsys):
+    class Flailing:  # every hinge driven to the end of its range: it falls in every trial
+        def act(self, obs):
+            mean = torch.full((obs.shape[0], 69), 3.0)
+            return mean, torch.ones_like(mean)
+
+    env_cfg, cfg = TrackingEnvConfig(), PerturbedEvalConfig(trials=3, seed=5)
+    res = _evaluate(Flailing(), env_cfg, ["crouch"], cfg)
+    failed = res["clips"]["crouch"]["failed"]
+    assert [f["trial"] for f in failed] == [0, 1, 2] and res["failed_trials"] == 3
+    library = make_library(env_cfg, ["crouch"])
+    plan = TrialPlan.perturbed(library.durations, env_cfg.sim.control_dt, cfg)
+    for f, start, yaw, offset in zip(
+        failed, plan.start_steps, plan.perturbation.yaw, plan.perturbation.offset, strict=True
+    ):
+        assert f["start_s"] == pytest.approx(float(start) * env_cfg.sim.control_dt, abs=1e-4)
+        assert f["yaw_deg"] == pytest.approx(math.degrees(float(yaw)), abs=0.01)
+        assert f["offset_m"] == pytest.approx(offset.tolist(), abs=1e-4)
+        assert f["gt_err_max"] > 0.5 and 0 < f["first_failure_s"] < 5
+    assert format_results(res).count("crouch trial ") == 3

@@ -24,6 +24,7 @@ from polymimic.env.tracking import TrackingEnvConfig
 from polymimic.eval.core import (
     PerturbedEvalConfig,
     TrialPlan,
+    failed_trial_details,
     run_plan,
     summarize,
     summarize_trials,
@@ -31,6 +32,7 @@ from polymimic.eval.core import (
 from polymimic.policy.loader import load_policy
 from polymimic.utils import atomic_write
 
+MAX_FAILED_TRIALS_SHOWN = 3  # per clip in the printed table; the json lists every one
 ROBUST_KEYS = (
     "robust_success",
     "robust_gt_err",
@@ -64,9 +66,13 @@ def _evaluate(
     results = summarize(run(TrialPlan.nominal(durations, dt)), clips)
     if perturbed is None:
         return results
-    robust = summarize_trials(run(TrialPlan.perturbed(durations, dt, perturbed)), clips)
+    plan = TrialPlan.perturbed(durations, dt, perturbed)
+    trials = run(plan)
+    robust = summarize_trials(trials, clips)
     for name, c in robust.pop("clips").items():
-        results["clips"][name].update(c)
+        results["clips"][name].update(c, failed=[])
+    for failure in failed_trial_details(plan, trials, dt):
+        results["clips"][clips[failure.pop("clip_id")]]["failed"].append(failure)
     return {**results, **robust, "perturbed_eval": to_dict(perturbed)}
 
 
@@ -133,6 +139,16 @@ def format_results(results: dict) -> str:
     lines.append(last + (_robust_cells(results) if robust else ""))
     if robust:
         p = results["perturbed_eval"]
+        for name, c in results["clips"].items():
+            for f in c.get("failed", [])[:MAX_FAILED_TRIALS_SHOWN]:
+                dx, dy, dz = f["offset_m"] or (0.0, 0.0, 0.0)
+                lines.append(
+                    f"  {name} trial {f['trial']} failed at +{f['first_failure_s']:.2f} s (max "
+                    f"{f['gt_err_max']:.2f} m): start {f['start_s']:.2f} s, yaw {f['yaw_deg']:.0f} "
+                    f"deg, shift ({dx:+.2f}, {dy:+.2f}) m, lift {dz * 1000:+.1f} mm"
+                )
+            if len(c.get("failed", [])) > MAX_FAILED_TRIALS_SHOWN:
+                lines.append(f"  {name}: {len(c['failed'])} failed trials in all (see the json)")
         lines.append(
             f"robust: {p['trials']} perturbed trials per clip (seed {p['seed']}, pushes "
             f"{'on' if p['pushes'] else 'off'}); success = share of trials with max <= 0.5 m"
