@@ -16,25 +16,17 @@ it was trained on (so that it does not forget them), from the pipeline's stage-3
 from __future__ import annotations
 
 import dataclasses
-import math
 from dataclasses import dataclass
 from pathlib import Path
 
 import mujoco
 import numpy as np
-import torch
 
 from polymimic import humanoid
 from polymimic.configs import Config, merge, param
 from polymimic.errors import UserError
-from polymimic.eval.core import (
-    PerturbedEvalConfig,
-    run_trials,
-    set_up_trials,
-    summarize,
-    summarize_trials,
-    trial_clip_ids,
-)
+from polymimic.eval.core import PerturbedEvalConfig
+from polymimic.eval.evaluate import evaluate_policy
 from polymimic.learn.config import TrainConfig, finetune_config
 from polymimic.learn.pipeline import PIPELINE_PRESETS
 from polymimic.motion.clip import Clip, forward_kinematics, save_clip
@@ -203,34 +195,22 @@ def import_takes(
 def evaluate_clips(
     policy, clips: list[str], names: list[str], perturbed: PerturbedEvalConfig
 ) -> dict[str, dict]:
-    """The evaluator's nominal rollout and perturbed trials of ``policy`` (a loaded Policy) on
-    ``clips`` (names or clip files), as :func:`polymimic.eval.evaluate.evaluate_policy` runs
-    them, per clip (keyed by ``names``) with the clip time of the first failure:
-    ``lost_at_s`` of the nominal rollout and ``trial_lost_at_s`` the earliest of the failed
-    trials (None where none failed)."""
-    nominal = run_trials(policy.actor, policy.make_env(clips))
-    results = summarize(nominal, names)["clips"]
-    env = policy.make_env(
-        clips,
-        num_envs=len(clips) * perturbed.trials,
-        eval_clip_ids=trial_clip_ids(len(clips), perturbed.trials),
-    )
-    set_up_trials(env, perturbed)
-    trials = run_trials(policy.actor, env)
-    robust = summarize_trials(trials, names)["clips"]
-    lost_at = env.eval_start_steps.cpu().double() * env.dt + trials.first_failure_s
-    for i, name in enumerate(names):
-        rows = trials.clip_ids == i
-        results[name].update(robust[name])
-        results[name]["lost_at_s"] = _seconds(nominal.first_failure_s[i])
-        earliest = torch.nan_to_num(lost_at[rows], nan=math.inf).min()
-        results[name]["trial_lost_at_s"] = _seconds(earliest)
-    return results
-
-
-def _seconds(t: torch.Tensor) -> float | None:
-    value = float(t)
-    return round(value, 4) if math.isfinite(value) else None
+    """The shared evaluator's nominal rollout and perturbed trials of ``policy`` (a loaded
+    Policy) on ``clips`` (names or clip files; :func:`polymimic.eval.evaluate.evaluate_policy`),
+    per clip keyed by ``names``, with the clip time of the first failure: ``lost_at_s`` of the
+    nominal rollout and ``trial_lost_at_s`` the earliest of the failed trials (None where none
+    failed)."""
+    results = evaluate_policy(policy, clips, perturbed)["clips"]
+    out = {}
+    for clip, name in zip(clips, names, strict=True):
+        r = results[clip]
+        lost = [f["start_s"] + f["first_failure_s"] for f in r["failed"]]
+        out[name] = {
+            **r,
+            "lost_at_s": r["first_failure_s"],
+            "trial_lost_at_s": round(min(lost), 4) if lost else None,
+        }
+    return out
 
 
 def verdict(take: Take, result: dict | None, limits: TrackLimits = LIMITS) -> tuple[str, str]:

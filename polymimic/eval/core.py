@@ -337,12 +337,16 @@ def run_groups(
 
 def summarize(trials: Trials, clip_names: Sequence[str]) -> dict:
     """Per clip (over its trials): ``gt_err`` the mean of the trials' means, ``gt_err_max``
-    their max, ``success`` no trial failed, ``steps``; overall ``success`` = 1 - the share of
+    their max, ``success`` no trial failed, ``steps``, ``first_failure_s`` the earliest step
+    over 0.5 m from the start (None: none); overall ``success`` = 1 - the share of
     clips failed, ``gt_err`` the mean over clips, ``failed_clips``."""
     rows = _rows_of_clips(trials, clip_names)
     gt_err = torch.stack([trials.gt_err[r].mean() for r in rows])
     gt_max = torch.stack([trials.gt_err_max[r].max() for r in rows])
     steps = torch.stack([trials.steps[r].max() for r in rows])
+    first = torch.stack(
+        [torch.nan_to_num(trials.first_failure_s[r], nan=math.inf).min() for r in rows]
+    )
     failed = gt_max > FAIL_THRESHOLD
     per_clip = {
         name: {
@@ -350,6 +354,7 @@ def summarize(trials: Trials, clip_names: Sequence[str]) -> dict:
             "gt_err_max": float(gt_max[i]),
             "success": bool(not failed[i]),
             "steps": int(steps[i]),
+            "first_failure_s": round(float(first[i]), 4) if failed[i] else None,
         }
         for i, name in enumerate(clip_names)
     }
