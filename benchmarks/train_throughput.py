@@ -6,7 +6,10 @@ physics (`Batch.step`) and the share of `TrackingEnv.step` spent outside it; and
 run the raw `mujoco.batch` stepping rate of the same model and env count at the default physics
 (SimConfig) and at the legacy physics of the earlier checkpoints (sim.base.LEGACY_SIM),
 alternating in short rounds. The last line is the ratio end-to-end / raw physics (default
-settings) for the cpu preset. ``--bf16`` adds the cpu preset with ``ppo.bf16=True``.
+settings) for the cpu preset. ``--bf16`` adds the cpu preset with ``ppo.bf16=True``. And the
+update alone: its time, its FLOP rate (:func:`update_flops`) against the machine's matmul rate
+at the update's biggest shape: near 100 %, a leaner update can only mean fewer FLOPs (epochs,
+minibatch passes, layer widths), not a faster kernel.
 
     python benchmarks/train_throughput.py [--iterations 6] [--clip walk] [--threads 0] [--bf16]
 """
@@ -65,6 +68,32 @@ def ppo_rate(preset: str, overrides: list[str], clip: str, iterations: int, thre
             trainer.tb.close()
 
 
+def update_flops(trainer: PPOTrainer) -> float:
+    """FLOPs of one PPO update of ``trainer``: per sample and epoch, the actor's and critic's
+    forward passes, their weight gradients, and the input gradients of every layer but the
+    first (the observations need none); 2 FLOPs per multiply-add."""
+    macs_forward = macs_input_grads = 0
+    for net in (trainer.actor.net, trainer.critic.net):
+        layers = [m for m in net if isinstance(m, torch.nn.Linear)]
+        macs_forward += sum(m.in_features * m.out_features for m in layers)
+        macs_input_grads += sum(m.in_features * m.out_features for m in layers[1:])
+    per_sample = 2 * (2 * macs_forward + macs_input_grads)
+    ppo = trainer.cfg.ppo
+    return per_sample * ppo.epochs * trainer.samples_per_rank_iteration
+
+
+def gemm_rate(rows: int, inner: int, cols: int, seconds: float = 2.0) -> float:
+    """FLOP/s of this machine's float32 matmul at the update's biggest shape (a minibatch
+    through the first layer): what the update could reach if it were GEMMs only."""
+    a, b = torch.randn(rows, inner), torch.randn(inner, cols)
+    a @ b  # warm-up
+    count, t0 = 0, time.perf_counter()
+    while time.perf_counter() - t0 < seconds:
+        a @ b
+        count += 1
+    return 2 * rows * inner * cols * count / (time.perf_counter() - t0)
+
+
 def _iterations(trainer: PPOTrainer, iterations: int) -> dict:
     cfg, env = trainer.cfg, trainer.env
     trainer.buffer = RolloutBuffer(cfg.ppo.horizon, cfg.num_envs, env.obs_dim, env.act_dim)
@@ -92,7 +121,17 @@ def _iterations(trainer: PPOTrainer, iterations: int) -> dict:
         obs, row = trainer.iterate(obs)
         collect.append(row["collect_frac"])
     wall = time.perf_counter() - t0
+    update_s = []
+    for _ in range(3):  # the update alone, on the last rollout
+        t = time.perf_counter()
+        trainer.ppo.update(trainer.buffer)
+        update_s.append(time.perf_counter() - t)
+    first = trainer.actor.net[0]
+    mb = trainer.samples_per_rank_iteration // cfg.ppo.minibatches
     return {
+        "update_s": float(np.median(update_s)),
+        "update_flop_per_s": update_flops(trainer) / float(np.median(update_s)),
+        "gemm_flop_per_s": gemm_rate(mb, first.in_features, first.out_features),
         "samples_per_s": iterations * trainer.samples_per_rank_iteration / wall,
         "collect_frac": float(np.median(collect)),
         "physics_frac": physics[0] / wall,
@@ -141,6 +180,11 @@ def main() -> None:
               f"(actor {r['actor']}, N={r['num_envs']}, collection {r['collect_frac']:.0%}, "
               f"physics {r['physics_frac']:.0%} of the wall time, env.step outside the "
               f"physics {r['env_outside']:.0%})")  # fmt: skip
+    for name, r in results.items():
+        print(f"{name:>20}: update {r['update_s'] * 1000:,.0f} ms per iteration, "
+              f"{r['update_flop_per_s'] / 1e9:.1f} GFLOP/s = "
+              f"{r['update_flop_per_s'] / r['gemm_flop_per_s']:.0%} of this machine's matmul "
+              f"at the first layer's shape ({r['gemm_flop_per_s'] / 1e9:.1f} GFLOP/s)")  # fmt: skip
     print(f"ratio end-to-end / raw physics (cpu preset, default physics): "
           f"{cpu['samples_per_s'] / raw['default']:.3f}")  # fmt: skip
 
