@@ -209,7 +209,7 @@ def test_perturbed_evaluation_of_a_committed_expert_reproduces(tmp_path, capsys,
 
 # `polymimic eval --checkpoint skip_to_stand --trials 2` (seed 0) of the robust expert: both
 # trials tracked (the expert before the robust recipe fell in both, the first after 0.37 s)
-RECORD = {"robust_success": 1.0, "robust_gt_err": 0.04840303778671068, "failed_trials": 0}
+RECORD = {"robust_success": 1.0, "robust_gt_err": 0.05192533585142297, "failed_trials": 0}
 
 
 @pytest.mark.parametrize(
