@@ -21,6 +21,7 @@ from __future__ import annotations
 import hashlib
 import math
 import re
+from collections.abc import Iterable
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -128,28 +129,43 @@ def _show(tok: str, limit: int = 40) -> str:
 
 
 class _Tokens:
-    def __init__(self, path: Path, text: str):
+    """The hierarchy's whitespace-separated tokens, split off line by line as the parser asks
+    for them: a file that breaks a limit (e.g. 100,000 joints) is refused at the line that
+    breaks it, without tokenising the rest."""
+
+    def __init__(self, path: Path, lines: Iterable[str]):
         self.path = path
-        self.items: list[tuple[str, int]] = []
-        for lineno, line in enumerate(text.splitlines(), start=1):
-            self.items.extend((tok, lineno) for tok in line.split())
-        self.i = 0
+        self._lines = enumerate(lines, start=1)
+        self._pending: list[str] = []  # the current line's tokens still to read, reversed
+        self._lineno: int | None = None  # the line of the next token (at the end: the last)
+        self._fill()
+
+    def _fill(self) -> None:
+        while not self._pending:
+            numbered = next(self._lines, None)
+            if numbered is None:
+                return
+            lineno, line = numbered
+            self._pending = line.split()[::-1]
+            if self._pending:
+                self._lineno = lineno
 
     def fail(self, msg: str, lineno: int | None = None):
         where = f" (line {lineno})" if lineno else ""
         raise UserError(f"{self.path}: {msg}{where}")
 
     def peek(self) -> str | None:
-        return self.items[self.i][0] if self.i < len(self.items) else None
+        return self._pending[-1] if self._pending else None
 
     def line(self) -> int | None:
-        return self.items[min(self.i, len(self.items) - 1)][1] if self.items else None
+        return self._lineno
 
     def next(self, what: str) -> str:
-        if self.i >= len(self.items):
+        if not self._pending:
             self.fail(f"truncated file: expected {what}, found end of file")
-        tok = self.items[self.i][0]
-        self.i += 1
+        tok = self._pending.pop()
+        if not self._pending:
+            self._fill()
         return tok
 
     def expect(self, word: str, context: str = "") -> None:
@@ -246,7 +262,7 @@ def parse_bvh_text(text: str, path: str | Path = "<string>") -> BvhFile:
         m_line = next(i for i, ln in enumerate(lines) if ln.strip() == "MOTION")
     except StopIteration:
         raise UserError(f"{path}: missing MOTION section (is the file truncated?)") from None
-    tk = _Tokens(path, "\n".join(lines[:m_line]))
+    tk = _Tokens(path, lines[:m_line])
     if tk.peek() != "HIERARCHY":
         tk.fail("missing HIERARCHY section at the start of the file")
     tk.next("HIERARCHY")
