@@ -404,18 +404,17 @@ def failed_trial_details(plan: TrialPlan, trials: Trials, dt: float) -> list[dic
     clip-major): its clip id, its index among the clip's trials (the same trial again with the
     same ``--trials`` and ``--trial-seed``), its start in the clip, its yaw, xy shift and lift,
     and when and how badly it failed."""
-    out = []
+    out, p = [], plan.perturbation
     for i in trials.failed.nonzero().flatten().tolist():
         c = int(plan.clip_ids[i])
         first_row = int((plan.clip_ids == c).nonzero()[0])
-        p = plan.perturbation
         out.append(
             {
                 "clip_id": c,
                 "trial": i - first_row,
                 "start_s": round(float(plan.start_steps[i]) * dt, 4),
-                "yaw_deg": round(math.degrees(float(p.yaw[i])), 2) if p is not None else 0.0,
-                "offset_m": [round(float(v), 4) for v in p.offset[i]] if p is not None else [],
+                "yaw_deg": round(math.degrees(float(p.yaw[i])), 2),
+                "offset_m": [round(float(v), 4) for v in p.offset[i]],
                 "first_failure_s": round(float(trials.first_failure_s[i]), 4),
                 "gt_err_max": round(float(trials.gt_err_max[i]), 4),
             }

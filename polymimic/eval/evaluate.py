@@ -141,7 +141,7 @@ def format_results(results: dict) -> str:
         p = results["perturbed_eval"]
         for name, c in results["clips"].items():
             for f in c.get("failed", [])[:MAX_FAILED_TRIALS_SHOWN]:
-                dx, dy, dz = f["offset_m"] or (0.0, 0.0, 0.0)
+                dx, dy, dz = f["offset_m"]
                 lines.append(
                     f"  {name} trial {f['trial']} failed at +{f['first_failure_s']:.2f} s (max "
                     f"{f['gt_err_max']:.2f} m): start {f['start_s']:.2f} s, yaw {f['yaw_deg']:.0f} "
