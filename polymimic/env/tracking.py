@@ -39,6 +39,7 @@ from polymimic.env import metrics as M
 from polymimic.env import observations as O
 from polymimic.env import perturb as P
 from polymimic.env import rewards as R
+from polymimic.env import starts as S
 from polymimic.env import terminations as T
 from polymimic.errors import UserError
 from polymimic.motion.library import MotionState
@@ -83,6 +84,8 @@ class TrackingEnvConfig(Config):
     reward: R.RewardConfig = param(factory=R.RewardConfig)
     # drawn at every training reset; eval mode ignores it (the evaluator sets each trial's)
     perturb: P.PerturbationConfig = param(factory=P.PerturbationConfig)
+    # where training episodes start: uniform in the clip, or where the policy fails
+    adaptive_starts: S.AdaptiveStartConfig = param(factory=S.AdaptiveStartConfig)
 
     def to_dict(self) -> dict:
         return to_dict(self)
@@ -189,6 +192,11 @@ class TrackingEnv:
         self._push_vel: Tensor | None = None  # (N, P, 2)
         # an upper bound of any episode's control steps (what a push schedule covers)
         self._max_episode_steps = math.ceil(float(self._durations.max()) / self.dt)
+        # failure-weighted reset starts (training only); None: the library's uniform draw
+        self.start_sampler: S.FailureStarts | None = None
+        if cfg.adaptive_starts.enabled and not self.eval_mode:
+            weights = getattr(library, "weights", torch.ones(library.num_clips))
+            self.start_sampler = S.FailureStarts(self._durations, weights, cfg.adaptive_starts)
         self.obs: Tensor | None = None
         self._stale = False
 
@@ -292,6 +300,8 @@ class TrackingEnv:
                                        cfg.grace_steps)  # fmt: skip
         terminated = failed | diverged
         truncated = T.clip_ended(self.times, self._durations[self.clip_ids], self.dt) & ~terminated
+        if self.start_sampler is not None:
+            self.start_sampler.record(self.clip_ids, self.times, terminated)
 
         obs = self._observe(sim, future, time_to)
         if diverged.any():  # keep garbage out of the learner: zero obs and reward
@@ -454,8 +464,8 @@ class TrackingEnv:
             if self._trial_perturbation is not None:
                 pert = self._trial_perturbation.rows(ids)
         else:
-            clips, times = self.library.sample(m, generator=self.generator,
-                                               start_prob=cfg.start_prob)  # fmt: skip
+            sampler = self.start_sampler or self.library
+            clips, times = sampler.sample(m, generator=self.generator, start_prob=cfg.start_prob)
             times = times.to(torch.float64)
         offset = self._grid[ids].clone()
         if cfg.spawn_jitter > 0:
