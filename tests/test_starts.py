@@ -8,6 +8,8 @@ import torch
 from polymimic.env.starts import AdaptiveStartConfig, FailureStarts, bin_weights
 from polymimic.env.tracking import TrackingEnv, TrackingEnvConfig
 from polymimic.errors import UserError
+from polymimic.learn.config import make_config
+from polymimic.learn.train import PPOTrainer
 
 
 def _sampler(durations=(1.2, 3.0), weights=(1.0, 1.0), **cfg):
@@ -92,3 +94,18 @@ def test_env_uses_it_for_training_resets_only(library2):
     assert TrackingEnvConfig.from_dict(old).adaptive_starts.enabled is False
     with pytest.raises(UserError, match="bin_s"):
         TrackingEnvConfig(adaptive_starts={"bin_s": 0})
+
+
+def test_a_training_run_logs_the_start_shift_and_resumes_its_counts(tmp_path):
+    run = tmp_path / "run"
+    on = ["env.adaptive_starts.enabled=true", "eval_every=1000", "save_every=1"]
+    cfg = make_config("tiny", ["max_iterations=2", *on], clips=("walk",))
+    first = PPOTrainer(cfg, run, show_progress=False)
+    first.train()
+    header = (run / "metrics.csv").read_text().splitlines()[0].split(",")
+    assert "starts_shift" in header
+    saved = first.env.start_sampler.state_dict()
+    assert saved["visits"].sum() > 0
+    again = PPOTrainer(None, run, resume=True, show_progress=False, overrides=["max_iterations=2"])
+    assert torch.equal(again.env.start_sampler.visits, saved["visits"])
+    assert torch.equal(again.env.start_sampler.fails, saved["fails"])

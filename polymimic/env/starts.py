@@ -20,8 +20,8 @@ Our form of it (:class:`FailureStarts`):
   also drawn more; with no failure recorded yet it is the uniform draw;
 - the time is uniform inside the drawn bin, and a share ``start_prob`` still starts at t = 0.
 
-Training envs only; the evaluator's trials never use it. The counts are not checkpointed: a
-resumed run starts from the uniform draw and relearns them within ``memory_steps`` steps.
+Training envs only; the evaluator's trials never use it. The counts travel in the trainers'
+checkpoints (``state_dict``), so a resumed run draws its starts as the interrupted one did.
 """
 
 from __future__ import annotations
@@ -119,6 +119,20 @@ class FailureStarts:
     def clip_shares(self) -> Tensor:
         """(C,) share of starts that go to each clip now."""
         return self.probabilities().sum(1)
+
+    def shift_from_uniform(self) -> float:
+        """Total-variation distance of the start draw from the uniform one: 0 = uniform, at most
+        ``1 - uniform_share`` (every adaptive start in one bin)."""
+        return 0.5 * float((self.probabilities() - self.uniform).abs().sum())
+
+    def state_dict(self) -> dict:
+        return {"visits": self.visits.cpu(), "fails": self.fails.cpu()}
+
+    def load_state_dict(self, state: dict) -> None:
+        """Counts of a checkpoint; ignored (uniform again) when its clips or bins differ."""
+        if tuple(state["visits"].shape) == tuple(self.visits.shape):
+            self.visits.copy_(state["visits"])
+            self.fails.copy_(state["fails"])
 
     def sample(
         self, n: int, generator: torch.Generator | None = None, start_prob: float = 0.0

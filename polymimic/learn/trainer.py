@@ -332,6 +332,8 @@ class Trainer:
         }
         if self.device.type == "cuda":  # actions and minibatches are drawn on the device
             out["cuda_rng"] = torch.cuda.get_rng_state(self.device)
+        if (starts := self.env.start_sampler) is not None:
+            out["start_sampler"] = starts.state_dict()
         return out
 
     def _restore_progress(self, state: dict) -> None:
@@ -342,6 +344,8 @@ class Trainer:
         torch.set_rng_state(state["rng"])
         if self.device.type == "cuda" and "cuda_rng" in state:
             torch.cuda.set_rng_state(state["cuda_rng"], self.device)
+        if (starts := self.env.start_sampler) is not None and "start_sampler" in state:
+            starts.load_state_dict(state["start_sampler"])
 
     def _record_best(self, ev: dict) -> None:
         """Make ``ev`` the run's best: its summary, ``checkpoints/best.pt``, ``eval_best.json``."""
@@ -388,6 +392,11 @@ class Trainer:
         count = torch.tensor(float(self.env.sim.divergence_count), device=self.device)
         return round(float(distributed.all_reduce_mean(count)) * distributed.world_size())
 
+    def _start_metrics(self) -> dict:
+        """How far the failure-weighted start draw has moved from the uniform one (if on)."""
+        starts = self.env.start_sampler
+        return {} if starts is None else {"starts_shift": round(starts.shift_from_uniform(), 4)}
+
     def _log_row(self, row: dict) -> None:
         for k, v in row.items():
             if k != "iteration" and isinstance(v, int | float) and math.isfinite(v):
@@ -430,6 +439,7 @@ class Trainer:
                 "samples_per_s": round(samples_per_iteration / t_iter, 1),
                 "sim_diverged": sim_diverged - sim_before,  # envs reset after a divergence
                 **metrics,
+                **self._start_metrics(),
                 "eval_success": "",  # filled on evaluation iterations (fixes the CSV header)
                 "eval_gt_err": "",
                 **({"eval_robust_success": ""} if self.cfg.eval_trials else {}),
