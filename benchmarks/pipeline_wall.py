@@ -3,8 +3,10 @@ durations measured here (an estimate, not a timing of the pipeline itself).
 
 - distillations and fine-tunes: the mean ``wall_s`` of the rows in ``--table`` (their budget is
   wall-clock minutes, so this is the machine-independent part);
-- baselines: their sample budget over the per-lane rate of the scratch runs in ``--rates``
-  (two lanes busy, as in the pipeline; :func:`lane_rate`);
+- baselines: their sample budget over the per-lane rate of the 11 M baseline runs released in
+  ``--rates`` (or the unfinished scratch runs of a runs folder); they trained with two lanes
+  busy, as in the pipeline (:func:`lane_rate`); the long row is left out of the rate, since
+  parts of it ran alone on both cores;
 - experts: the shipped ones are reused (a fresh checkout trains none).
 
 The schedule is :func:`polymimic.learn.pipeline.simulated_wall` of the plan that
@@ -12,7 +14,7 @@ The schedule is :func:`polymimic.learn.pipeline.simulated_wall` of the plan that
 front. The evaluations of finished rows (in the pipeline's own process) are left out.
 
     python benchmarks/pipeline_wall.py [--table results/table1_robust] [--seeds 3] [--jobs 2]
-        [--rates results/table1_robust/partial_runs]
+        [--rates results/table1_robust/runs]
 """
 
 from __future__ import annotations
@@ -38,11 +40,16 @@ def row_walls(table: Path, stage: str) -> list[float]:
 
 
 def lane_rate(runs: Path, window: int = 100) -> tuple[float, list[str]]:
-    """Samples/s of one lane: per scratch run under ``runs``, its fastest stretch of ``window``
-    iterations (wall including evaluations; the fastest, because these runs shared the machine
-    with other work for parts of their history), then the mean over runs."""
+    """Samples/s of one lane: per scratch run under ``runs`` (released ``baseline_direct_ppo_seed*``
+    logs, or a runs folder's ``seed*/scratch``), its fastest stretch of ``window`` iterations
+    (wall including evaluations; the fastest, because these runs shared the machine with other
+    work for parts of their history), then the mean over runs."""
     rates, used = [], []
-    for metrics in sorted(runs.glob("seed*/scratch*/metrics.csv")):
+    found = [
+        *runs.glob("baseline_direct_ppo_seed*/metrics.csv"),
+        *runs.glob("seed*/scratch/metrics.csv"),
+    ]
+    for metrics in sorted(found):
         with open(metrics) as f:
             rows = [(int(r["samples"]), float(r["wall_s"])) for r in csv.DictReader(f)]
         stretches = [
@@ -61,7 +68,7 @@ def lane_rate(runs: Path, window: int = 100) -> tuple[float, list[str]]:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--table", type=Path, default=Path("results/table1_robust"))
-    ap.add_argument("--rates", type=Path, default=Path("results/table1_robust/partial_runs"))
+    ap.add_argument("--rates", type=Path, default=Path("results/table1_robust/runs"))
     ap.add_argument("--preset", default="robust")
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--jobs", type=int, default=2)
