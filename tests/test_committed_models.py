@@ -131,3 +131,23 @@ def test_demo_clips_shows_only_the_clips_named(tmp_path, capsys):
     assert [p.name for p in tmp_path.glob("*.mp4")] == ["crawl.mp4"]
     assert "crawl" in capsys.readouterr().out
     assert main(["demo", "--clips", "no_such_clip", "--out", str(tmp_path)]) == 2
+
+
+ROBUST_TABLE = json.loads((ROOT / "results" / "table1_robust" / "table1.json").read_text())
+
+
+@pytest.mark.parametrize("experiment", ["Baseline: Direct PPO w/o BC, 33 M samples"])
+def test_robust_table1_row_reproduces_with_its_perturbed_trials(experiment, assert_reproduces):
+    """A row of the robust Table 1 (results/table1_robust/), nominal and its 16 perturbed trials
+    per clip of trial seed 0, from its committed checkpoint. One row: each costs ~15 s, and
+    the released unified policies' own tests cover the stage-3 checkpoints."""
+    trials = ROBUST_TABLE["info"]["eval_trials"]
+    for row in ROBUST_TABLE["rows"][experiment]:
+        fresh = evaluate_checkpoint(
+            ROOT / row["checkpoint"], perturbed=PerturbedEvalConfig(trials=trials, seed=0)
+        )
+        clips = {c: {"success": s, "gt_err": e} for c, (s, e) in row["clips"].items()}
+        assert_reproduces(fresh, {"success": row["success"], "clips": clips})
+        for clip, robust in row["clips_robust"].items():  # the table keeps no robust gt_err
+            assert fresh["clips"][clip]["robust_success"] == pytest.approx(robust, abs=1 / trials)
+        assert fresh["robust_success"] == pytest.approx(row["robust_success"], abs=1 / trials)
