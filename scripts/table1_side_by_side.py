@@ -27,11 +27,6 @@ def mean_std(values: list[float], digits: int) -> str:
     return f"{statistics.mean(values):.{digits}f} +- {statistics.stdev(values):.{digits}f}"
 
 
-def base_name(row: str) -> str:
-    """A row's name without the sample budget a baseline row carries."""
-    return row.split(",")[0] if row.startswith("Baseline") else row
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--old", type=Path, default=Path("results/table1.json"))
@@ -47,11 +42,10 @@ def main() -> None:
         "| new: nominal success; gt_err | new: robust | seeds | new: clips below 1.0 robust |"
     )
     print("|---|---|---|---|---|---|---|")
-    old_by_base = {base_name(k): v for k, v in old.items()}
     for name in dict.fromkeys([*new, *old]):
         runs = new.get(name, [])
-        o = (old.get(name) or old_by_base.get(base_name(name)) or [None])[0]
-        o_robust = old_robust.get(name) or old_robust.get(base_name(name)) or {}
+        o = (old.get(name) or [None])[0]  # the old table had no 33 M row
+        o_robust = old_robust.get(name) or {}
         old_cells = (
             f"{o['success']:.2f}; {o['gt_err']:.4f}" if o else "",
             f"{o_robust['robust_success']:.3f}" if o_robust else "",
