@@ -30,7 +30,7 @@ from polymimic.configs import apply_overrides, from_dict, merge
 from polymimic.eval.core import PerturbedEvalConfig
 from polymimic.eval.evaluate import evaluate_checkpoint
 from polymimic.learn.config import TrainConfig
-from polymimic.learn.pipeline import release_paths
+from polymimic.learn.pipeline import release_paths, run_status
 from polymimic.learn.train import PPOTrainer
 
 
@@ -74,17 +74,19 @@ def main() -> None:
 
 
 def _train_arm(base: TrainConfig, overrides: list[str], ckpt: Path, run: Path):
-    """Train (or resume, or find finished) one arm; its best checkpoint and training summary."""
+    """Train (or resume, or find finished) one arm; its best checkpoint and training summary.
+    A run folder made with other overrides is an error, not silently reused."""
     warm = run.parent / f"{run.parent.name}_warm_start.pt"
     warm.parent.mkdir(parents=True, exist_ok=True)
     if not warm.is_file():
         shutil.copyfile(ckpt, warm)
-    if (run / "summary.json").is_file():
+    cfg = apply_overrides(base, overrides, where="--arm")
+    status = run_status(run, cfg)
+    if status == "done":
         summary = json.loads((run / "summary.json").read_text())
     else:
-        resume = (run / "checkpoints" / "last.pt").is_file()
-        cfg = None if resume else apply_overrides(base, overrides, where="--arm")
-        trainer = PPOTrainer(cfg, run, resume=resume, kind="expert",
+        resume = status == "partial"
+        trainer = PPOTrainer(None if resume else cfg, run, resume=resume, kind="expert",
                              init_checkpoint=None if resume else warm)  # fmt: skip
         summary = trainer.train()
     return run / "checkpoints" / "best.pt", summary

@@ -139,8 +139,9 @@ ROBUST_TABLE = json.loads((ROOT / "results" / "table1_robust" / "table1.json").r
 @pytest.mark.parametrize("experiment", ["Baseline: Direct PPO w/o BC, 33 M samples"])
 def test_robust_table1_row_reproduces_with_its_perturbed_trials(experiment, assert_reproduces):
     """A row of the robust Table 1 (results/table1_robust/), nominal and its 16 perturbed trials
-    per clip of trial seed 0, from its committed checkpoint. One row: each costs ~15 s, and
-    the released unified policies' own tests cover the stage-3 checkpoints."""
+    per clip of trial seed 0, from its committed checkpoint. One row: each costs ~30 s
+    (measured beside other work), and the released unified policies' own tests cover the
+    stage-3 checkpoints."""
     trials = ROBUST_TABLE["info"]["eval_trials"]
     for row in ROBUST_TABLE["rows"][experiment]:
         fresh = evaluate_checkpoint(

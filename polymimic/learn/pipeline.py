@@ -309,7 +309,7 @@ def _comparable(d):
     return d
 
 
-def _run_status(run: Path, cfg) -> str:
+def run_status(run: Path, cfg) -> str:
     """'new', 'partial' (resume from last.pt) or 'done' (summary.json); a run folder holding a
     different configuration is an error, not silently reused."""
     if (run / "config.json").is_file():
@@ -352,7 +352,7 @@ def _apply_threads(job: Job, threads: int) -> None:
 def run_job(job: Job, threads: int = 0, show_progress: bool = False) -> dict:
     """Train one job, resuming a partial run and skipping a finished one (a worker entry)."""
     _apply_threads(job, threads)
-    status = _run_status(job.run, job.cfg)
+    status = run_status(job.run, job.cfg)
     if status == "done":
         return _finished(job, json.loads((job.run / "summary.json").read_text()))
     overrides = []
