@@ -427,3 +427,31 @@ def test_simulated_wall_follows_the_schedule_and_the_long_path_first_is_shorter(
     assert simulated_wall(chain_first, seconds, workers=1) == 30.0
     with pytest.raises(ValueError, match="not in the plan"):
         simulated_wall([job("b", ("a",))], seconds, workers=2)
+
+
+def test_run_status_takes_a_shipped_expert_from_any_install_as_the_same(tmp_path):
+    from polymimic.configs import to_dict
+    from polymimic.learn.config import DistillConfig
+    from polymimic.learn.pipeline import run_status
+
+    def config(experts):
+        return DistillConfig(clips=("walk", "crawl", "walk_m"), experts=experts)
+
+    here = {
+        "walk": "polymimic/models/experts/walk.pt",
+        "crawl": "results/x/experts/crawl.pt",
+        "walk_m": "mirror:polymimic/models/experts/walk.pt",
+    }
+    run = tmp_path / "run"
+    run.mkdir()
+    # written by a pipeline whose package was installed from another checkout
+    elsewhere = here | {
+        "walk": "/other/checkout/polymimic/models/experts/walk.pt",
+        "walk_m": "mirror:/other/checkout/polymimic/models/experts/walk.pt",
+    }
+    (run / "config.json").write_text(json.dumps(to_dict(config(elsewhere))))
+    assert run_status(run, config(here)) == "new"
+    # another expert, or another user expert path, is another configuration
+    for changed in ({"walk": "polymimic/models/experts/crawl.pt"}, {"crawl": "/y/crawl.pt"}):
+        with pytest.raises(UserError, match="different configuration"):
+            run_status(run, config(here | changed))

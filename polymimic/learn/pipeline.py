@@ -299,10 +299,29 @@ def _eval_row(results: dict) -> dict:
     return row
 
 
+# where the package keeps its released experts, as a path's last parts
+_SHIPPED_EXPERT_PARTS = ("polymimic", "models", "experts")
+
+
+def _shipped_expert_ref(path: str) -> str:
+    """An expert path as a configuration means it: a checkpoint shipped in the package is the
+    same expert whichever checkout or environment it was installed in (a run's config.json
+    stores the path as it was, absolute where the package lay outside the working directory);
+    any other path stays as written."""
+    prefix = MIRRORED if path.startswith(MIRRORED) else ""
+    parts = Path(path[len(prefix) :]).parts
+    if len(parts) >= 4 and parts[-4:-1] == _SHIPPED_EXPERT_PARTS:
+        return f"{prefix}<shipped>/{parts[-1]}"
+    return path
+
+
 def _comparable(d):
-    """A config as JSON data without the thread counts (they may differ between invocations)."""
+    """A config as JSON data without the thread counts (they may differ between invocations)
+    and with the shipped experts' paths made independent of where the package is installed."""
     if isinstance(d, dict):
         out = {k: _comparable(v) for k, v in d.items() if k not in ("threads", "nthread")}
+        if isinstance(d.get("experts"), dict):
+            out["experts"] = {c: _shipped_expert_ref(p) for c, p in d["experts"].items()}
         return {k: v for k, v in out.items() if v != {}}
     if isinstance(d, list | tuple):
         return [_comparable(v) for v in d]
