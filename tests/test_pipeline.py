@@ -455,3 +455,42 @@ def test_run_status_takes_a_shipped_expert_from_any_install_as_the_same(tmp_path
     for changed in ({"walk": "polymimic/models/experts/crawl.pt"}, {"crawl": "/y/crawl.pt"}):
         with pytest.raises(UserError, match="different configuration"):
             run_status(run, config(here | changed))
+
+
+def test_pipeline_refuses_a_run_whose_expert_file_was_released_again(tmp_path, experts):
+    """The configuration names experts by path; a path that now holds another expert (a
+    continued expert released in place) must not reuse the run or the release made from the
+    old one, nor the fine-tune of its student."""
+    from polymimic.configs import merge
+    from polymimic.learn.pipeline import (
+        INPUTS_FILE,
+        PIPELINE_PRESETS,
+        ROW_FILE,
+        Job,
+        release_run,
+        released_row,
+        run_job,
+    )
+
+    walk = tmp_path / "walk.pt"
+    shutil.copyfile(experts["walk"], walk)
+    cfg = _smoke_cfg({"walk": walk, "swing": experts["swing"]}, 0.5)
+    job = Job("distill", "distill", cfg, tmp_path / "d")
+    run_job(job)
+    assert set(json.loads((job.run / INPUTS_FILE).read_text())["experts"]) == {"walk", "swing"}
+    ft_cfg = merge(PIPELINE_PRESETS["smoke"].finetune, {"clips": cfg.clips})
+    student = job.run / "checkpoints" / "best.pt"
+    finetune = Job("ft", "finetune", ft_cfg, tmp_path / "ft", student, teacher_experts=cfg.experts)
+    run_job(finetune)
+    run_job(job), run_job(finetune)  # the same files: both reused
+    out = tmp_path / "out"
+    release_run(job.run, out, "stage2", "distill")
+    (out / "runs" / "stage2" / ROW_FILE).write_text(json.dumps({"eval_trials": 0}))
+    assert released_row(job, out, "stage2", 0) == {"eval_trials": 0}
+
+    shutil.copyfile(experts["swing"], walk)  # released again under the same path
+    for refused in (lambda: run_job(job), lambda: run_job(finetune)):
+        with pytest.raises(UserError, match="other expert files than those of walk"):
+            refused()
+    with pytest.raises(UserError, match="other expert files than those of walk"):
+        released_row(job, out, "stage2", 0)

@@ -10,6 +10,7 @@ reports mean and standard deviation.
 from __future__ import annotations
 
 import csv
+import hashlib
 import json
 import multiprocessing
 import os
@@ -244,7 +245,7 @@ def release_run(run: Path, out_dir: Path, slug: str, kind: str = "unified") -> P
     ckpt, logs = release_paths(out_dir, slug, kind)
     ckpt = slim_checkpoint(run / "checkpoints" / "best.pt", ckpt)
     logs.mkdir(parents=True, exist_ok=True)
-    for name in ("metrics.csv", "summary.json", "config.json", "eval_best.json"):
+    for name in ("metrics.csv", "summary.json", "config.json", "eval_best.json", INPUTS_FILE):
         if (run / name).is_file():
             shutil.copyfile(run / name, logs / name)
     return ckpt
@@ -266,8 +267,45 @@ def released_row(job: Job, out_dir: Path, slug: str, eval_trials: int) -> dict |
             f"{logs}: this released run was made with a different configuration; remove it "
             "(and its checkpoint) or choose another --out folder"
         )
+    check_inputs(logs, job)
     row = json.loads((logs / ROW_FILE).read_text())
     return row if row.get("eval_trials", 0) == eval_trials else None
+
+
+INPUTS_FILE = "inputs.json"  # beside a run's config.json: the contents of the files it names
+
+
+def _sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def job_inputs(job: Job) -> dict:
+    """What a job's configuration names by path, by content: the sha256 of each expert file of
+    a distillation, or of the distillation a fine-tune continues (an expert released again
+    under the same path is another input, which the configuration alone cannot tell)."""
+    experts = job.cfg.experts if job.kind == "distill" else job.teacher_experts
+    digests = {}
+    for clip, ref in (experts or {}).items():
+        path = Path(ref.removeprefix(MIRRORED))
+        if path.is_file():
+            digests[clip] = _sha256(path)
+    return {"experts": digests} if digests else {}
+
+
+def check_inputs(folder: Path, job: Job) -> None:
+    """Refuse a run or release in ``folder`` whose recorded inputs (INPUTS_FILE, if it has one)
+    differ from the files the job's configuration names now."""
+    if not (folder / INPUTS_FILE).is_file():
+        return  # written before inputs were recorded: the configuration check alone
+    stored = json.loads((folder / INPUTS_FILE).read_text()).get("experts", {})
+    now = job_inputs(job).get("experts", {})
+    changed = sorted(c for c in stored.keys() & now.keys() if stored[c] != now[c])
+    if changed:
+        raise UserError(
+            f"{folder}: made from other expert files than those of {', '.join(changed)} now "
+            "(released again since); remove it (and what was trained from it) or choose "
+            "another folder"
+        )
 
 
 def _expert_path(experts_dir: Path, clip: str) -> Path | None:
@@ -360,6 +398,8 @@ class Job:
     # a finished run of the same configuration but a smaller max_samples: this run copies it
     # and trains on to its own budget (the long baseline continues the seed-0 one)
     continues: Path | None = None
+    # a fine-tune: the experts of the distillation it continues (for job_inputs)
+    teacher_experts: dict[str, str] | None = None
 
 
 def _apply_threads(job: Job, threads: int) -> None:
@@ -372,6 +412,8 @@ def run_job(job: Job, threads: int = 0, show_progress: bool = False) -> dict:
     """Train one job, resuming a partial run and skipping a finished one (a worker entry)."""
     _apply_threads(job, threads)
     status = run_status(job.run, job.cfg)
+    if status != "new":
+        check_inputs(job.run, job)
     if status == "done":
         return _finished(job, json.loads((job.run / "summary.json").read_text()))
     overrides = []
@@ -398,6 +440,8 @@ def run_job(job: Job, threads: int = 0, show_progress: bool = False) -> dict:
             show_progress=show_progress,
             overrides=overrides,
         )
+    if not resume and (inputs := job_inputs(job)):
+        (job.run / INPUTS_FILE).write_text(json.dumps(inputs, indent=1))
     return _finished(job, trainer.train())
 
 
@@ -487,6 +531,7 @@ def plan_jobs(
                     runs_dir / tag / f"finetune_r{ratio:g}",
                     init=dj.run / "checkpoints" / "best.pt",
                     after=(dj.name,),
+                    teacher_experts=dj.cfg.experts,
                 )
             )
     if not pp.baseline:
