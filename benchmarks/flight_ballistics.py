@@ -32,6 +32,7 @@ from polymimic import humanoid
 from polymimic.dataset import expand_clips, load_spec, resolve_clip
 from polymimic.motion.clip import forward_kinematics, load_clip
 from polymimic.motion.quality import source_for
+from polymimic.motion.retarget import true_runs
 
 AIRBORNE_M = 0.02
 LIFT_M = 0.05
@@ -53,11 +54,9 @@ def centre_of_mass(model: mujoco.MjModel, qpos: np.ndarray) -> np.ndarray:
 
 def flights(lowest_z: np.ndarray) -> list[tuple[int, int]]:
     """[start, end) frame ranges of the flights of a (T,) lowest-point height."""
-    air = np.concatenate([[False], lowest_z > AIRBORNE_M, [False]])
-    edges = np.flatnonzero(np.diff(air.astype(np.int8)))
     return [
         (int(s), int(e))
-        for s, e in zip(edges[::2], edges[1::2], strict=True)
+        for s, e in true_runs(lowest_z > AIRBORNE_M)
         if e - s >= MIN_FRAMES and lowest_z[s:e].max() > LIFT_M
     ]
 

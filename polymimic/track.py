@@ -32,6 +32,7 @@ from polymimic.learn.pipeline import PIPELINE_PRESETS
 from polymimic.motion.clip import Clip, forward_kinematics, save_clip
 from polymimic.motion.importer import import_clips
 from polymimic.motion.quality import PLAUSIBILITY_GOALS, check_clip, source_for, sustained_max
+from polymimic.motion.retarget import true_runs
 
 
 @dataclass(frozen=True)
@@ -75,13 +76,11 @@ ADAPT_PERTURBATION = PerturbedEvalConfig().magnitudes
 
 def longest_run(mask: np.ndarray) -> tuple[int, int]:
     """(length, first index) of the longest run of True in a (T,) bool array; (0, 0) if none."""
-    padded = np.concatenate([[False], np.asarray(mask, dtype=bool), [False]])
-    edges = np.flatnonzero(np.diff(padded.astype(np.int8)))
-    if len(edges) == 0:
+    runs = true_runs(np.asarray(mask, dtype=bool))
+    if not runs:
         return 0, 0
-    starts, ends = edges[::2], edges[1::2]
-    k = int(np.argmax(ends - starts))
-    return int(ends[k] - starts[k]), int(starts[k])
+    start, end = max(runs, key=lambda r: r[1] - r[0])  # the first of equally long runs
+    return int(end - start), int(start)
 
 
 def trackability(clip: Clip, lowest: np.ndarray, limits: TrackLimits = LIMITS) -> dict:

@@ -337,8 +337,8 @@ def _eval_row(results: dict) -> dict:
     return row
 
 
-# where the package keeps its released experts, as a path's last parts
-_SHIPPED_EXPERT_PARTS = ("polymimic", "models", "experts")
+# where the package keeps its released experts, as a path's last parts: polymimic/models/experts
+_SHIPPED_EXPERT_PARTS = SHIPPED_EXPERTS.parts[-3:]
 
 
 def _shipped_expert_ref(path: str) -> str:
@@ -348,7 +348,8 @@ def _shipped_expert_ref(path: str) -> str:
     any other path stays as written."""
     prefix = MIRRORED if path.startswith(MIRRORED) else ""
     parts = Path(path[len(prefix) :]).parts
-    if len(parts) >= 4 and parts[-4:-1] == _SHIPPED_EXPERT_PARTS:
+    n = len(_SHIPPED_EXPERT_PARTS)
+    if len(parts) > n and parts[-n - 1 : -1] == _SHIPPED_EXPERT_PARTS:
         return f"{prefix}<shipped>/{parts[-1]}"
     return path
 

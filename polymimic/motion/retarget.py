@@ -432,7 +432,7 @@ def rotation_copy(src_rot: np.ndarray, names: list[str]) -> tuple[np.ndarray, np
 # The fit
 
 
-def _phases(mask: np.ndarray) -> list[tuple[int, int]]:
+def true_runs(mask: np.ndarray) -> list[tuple[int, int]]:
     """Contiguous True runs of a (T,) mask as [start, end) pairs."""
     edges = np.diff(np.concatenate([[0], mask.astype(np.int8), [0]]))
     return list(zip(np.flatnonzero(edges == 1), np.flatnonzero(edges == -1), strict=True))
@@ -453,7 +453,7 @@ def contact_pins(scaled: ScaledSource) -> tuple[np.ndarray, np.ndarray]:
     for k, (_, joint) in enumerate(FOOT_POINTS):
         xy = scaled.joint(joint)[:, :2]
         planted = scaled.planted[:, k]
-        for a, b in _phases(planted):
+        for a, b in true_runs(planted):
             centre = xy[a:b].mean(axis=0)
             pin[a:b, k] = centre
             mask[a:b, k] = 1.0
