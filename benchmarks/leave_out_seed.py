@@ -1,0 +1,75 @@
+"""Issue 14: how much of the leave-out figure is the training seed? The leave-out stage-2
+distillation (results/accad31_leave_out/runs/stage2_bc75_dagger25_seed0/config.json) with
+another seed, for a sample budget instead of its 40 minutes, then the zero-shot evaluation of
+its best and last checkpoints on the held-out takes (16 perturbed trials each, trial seed 0):
+the same measurement as results/accad31_leave_out/stage2_continued_4.69M/ (seed 0).
+
+    python benchmarks/leave_out_seed.py RUN_FOLDER --seed 1 [--iterations 573] [--threads 2]
+        [--expert CLIP=CHECKPOINT ...]
+
+Run from the checkout root (the config names results/accad31/experts/). ``--expert`` replaces
+a clip's teacher (e.g. an older release of its expert). Resumes where RUN_FOLDER stopped;
+writes RUN_FOLDER/heldout_best.json and heldout_last.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from polymimic.configs import from_dict, merge
+from polymimic.dataset import expand_clips
+from polymimic.eval.core import PerturbedEvalConfig
+from polymimic.eval.evaluate import evaluate_checkpoint, format_results, write_results
+from polymimic.learn.config import DistillConfig
+from polymimic.learn.distill import DistillTrainer
+
+STAGE2 = Path("results/accad31_leave_out/runs/stage2_bc75_dagger25_seed0/config.json")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("run")
+    ap.add_argument("--seed", type=int, required=True)
+    ap.add_argument("--iterations", type=int, default=573, help="8,192 samples each")
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--expert", action="append", default=[], metavar="CLIP=CHECKPOINT")
+    args = ap.parse_args()
+    run = Path(args.run)
+    base = json.loads(STAGE2.read_text())
+    experts = dict(base["experts"])
+    for item in args.expert:
+        clip, _, path = item.partition("=")
+        if clip not in experts:
+            ap.error(f"--expert {item}: {clip} is not a training clip")
+        experts[clip] = path
+    cfg = merge(
+        from_dict(DistillConfig, base),
+        {
+            "experts": experts,
+            "seed": args.seed,
+            "max_minutes": 0.0,
+            "max_iterations": args.iterations,
+            "threads": args.threads,
+            "env": {"seed": args.seed, "sim": {"nthread": args.threads}},
+        },
+    )
+    if (run / "checkpoints" / "last.pt").exists():
+        DistillTrainer(None, run, resume=True, show_progress=True).train()
+    else:
+        DistillTrainer(cfg, run, show_progress=True).train()
+    held_out = expand_clips(("accad31_held_out",))
+    for name in ("best", "last"):
+        results = evaluate_checkpoint(
+            run / "checkpoints" / f"{name}.pt",
+            clips=list(held_out),
+            perturbed=PerturbedEvalConfig(trials=16, seed=0),
+        )
+        write_results(results, run / f"heldout_{name}")
+        print(f"held-out, {name} checkpoint (iteration {results['iteration']}):")
+        print(format_results(results))
+
+
+if __name__ == "__main__":
+    main()
