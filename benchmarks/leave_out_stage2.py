@@ -1,11 +1,13 @@
-"""Issue 14: how much of the leave-out figure is the training seed? The leave-out stage-2
-distillation (results/accad31_leave_out/runs/stage2_bc75_dagger25_seed0/config.json) with
-another seed, for a sample budget instead of its 40 minutes, then the zero-shot evaluation of
-its best and last checkpoints on the held-out takes (16 perturbed trials each, trial seed 0):
-the same measurement as results/accad31_leave_out/stage2_continued_4.69M/ (seed 0).
+"""Issue 14: what moves the leave-out figure: the training seed, the student's size, the
+teachers? The leave-out stage-2 distillation
+(results/accad31_leave_out/runs/stage2_bc75_dagger25_seed0/config.json) with another seed,
+actor and critic size or teachers, for a sample budget instead of its 40 minutes, then the
+zero-shot evaluation of its best and last checkpoints on the held-out takes (16 perturbed
+trials each, trial seed 0): the same measurement as
+results/accad31_leave_out/stage2_continued_4.69M/ (seed 0, 512-256).
 
-    python benchmarks/leave_out_seed.py RUN_FOLDER --seed 1 [--iterations 573] [--threads 2]
-        [--expert CLIP=CHECKPOINT ...]
+    python benchmarks/leave_out_stage2.py RUN_FOLDER [--seed 1] [--hidden 1024 512]
+        [--iterations 573] [--threads 2] [--expert CLIP=CHECKPOINT ...]
 
 Run from the checkout root (the config names results/accad31/experts/). ``--expert`` replaces
 a clip's teacher (e.g. an older release of its expert). Resumes where RUN_FOLDER stopped;
@@ -31,12 +33,14 @@ STAGE2 = Path("results/accad31_leave_out/runs/stage2_bc75_dagger25_seed0/config.
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("run")
-    ap.add_argument("--seed", type=int, required=True)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--hidden", type=int, nargs="+", help="actor and critic (default: 512 256)")
     ap.add_argument("--iterations", type=int, default=573, help="8,192 samples each")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--expert", action="append", default=[], metavar="CLIP=CHECKPOINT")
     args = ap.parse_args()
     run = Path(args.run)
+    hidden = tuple(args.hidden) if args.hidden else None
     base = json.loads(STAGE2.read_text())
     experts = dict(base["experts"])
     for item in args.expert:
@@ -49,6 +53,7 @@ def main() -> None:
         {
             "experts": experts,
             "seed": args.seed,
+            **({"policy": {"actor_hidden": hidden, "critic_hidden": hidden}} if hidden else {}),
             "max_minutes": 0.0,
             "max_iterations": args.iterations,
             "threads": args.threads,
