@@ -2,6 +2,7 @@
 
 import csv
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -12,12 +13,15 @@ from polymimic.eval import plots
 from polymimic.eval.plots import plot_runs, plot_success, read_metrics
 
 
-def write_metrics(run_dir, iterations=12, eval_every=3, seed=0):
-    """A metrics.csv shaped like the trainer's: eval columns only on eval iterations."""
+def write_metrics(run_dir, iterations=12, eval_every=3, seed=0, robust=False):
+    """A metrics.csv shaped like the trainer's: eval columns only on eval iterations;
+    ``robust``: with the perturbed evaluation's column too."""
     rng = np.random.default_rng(seed)
     run_dir.mkdir(parents=True, exist_ok=True)
     header = ["iteration", "samples", "wall_s", "reward", "r_gp", "r_gr", "eval_success"]
     header.append("eval_gt_err")
+    if robust:
+        header.append("eval_robust_success")
     with open(run_dir / "metrics.csv", "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=header)
         w.writeheader()
@@ -35,6 +39,8 @@ def write_metrics(run_dir, iterations=12, eval_every=3, seed=0):
             if it % eval_every == 0:
                 row["eval_success"] = min(1.0, it / iterations)
                 row["eval_gt_err"] = 0.3 * math.exp(-it / 5)
+            if robust:
+                row["eval_robust_success"] = "" if it % eval_every else 0.5 + 0.02 * it
             w.writerow(row)
     return run_dir
 
@@ -58,6 +64,7 @@ CURVES = {
     "eval_gt_err": lambda it, n: 0.3 * np.exp(-it / 5),
     "r_gp": lambda it, n: 0.3 + 0.04 * it,
     "r_gr": lambda it, n: 0.1 + 0.02 * it,
+    "eval_robust_success": lambda it, n: 0.5 + 0.02 * it,
 }
 
 
@@ -95,6 +102,23 @@ def test_plot_command_draws_every_metric_of_every_run(tmp_path, capsys, monkeypa
             np.testing.assert_array_equal(lines[name].get_xdata(), 512 * its)
             if key in CURVES:
                 np.testing.assert_allclose(lines[name].get_ydata(), CURVES[key](its, n))
+
+
+def test_plot_adds_the_robust_panel_where_a_run_has_perturbed_evaluations(tmp_path, monkeypatch):
+    figures = []
+    monkeypatch.setattr(plots, "_save", lambda fig, out: figures.append(fig) or Path(out))
+    plain = write_metrics(tmp_path / "plain")
+    robust = write_metrics(tmp_path / "robust", robust=True)
+    plot_runs([plain, robust], tmp_path / "c.png")
+    plot_runs([plain], tmp_path / "p.png")
+    both, plain_only = ([ax for ax in f.axes if ax.axison] for f in figures)
+    assert [ax.get_title() for ax in both][:3] == ["eval_success", "eval_robust_success",
+                                                   "eval_gt_err"]  # fmt: skip
+    (line,) = both[1].get_lines()  # the plain run has no perturbed evaluation to draw
+    assert line.get_label() == "robust"
+    np.testing.assert_array_equal(line.get_xdata(), [3, 6, 9, 12])
+    np.testing.assert_allclose(line.get_ydata(), 0.5 + 0.02 * np.array([3, 6, 9, 12]))
+    assert "eval_robust_success" not in [ax.get_title() for ax in plain_only]
 
 
 def test_plot_functions_and_missing_metrics(tmp_path):

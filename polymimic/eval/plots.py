@@ -44,8 +44,12 @@ def _save(fig, out: str | Path) -> Path:
     return out
 
 
+ROBUST = "eval_robust_success"  # the periodic perturbed evaluation, where a run made one
+
+
 def plot_runs(run_dirs: list[str | Path], out: str | Path, x: str = "iteration") -> Path:
-    """One PNG: eval success, eval gt_err, mean reward and each reward term against x."""
+    """One PNG: eval success, robust success (where a run has it), eval gt_err, mean reward
+    and each reward term against x."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -53,7 +57,8 @@ def plot_runs(run_dirs: list[str | Path], out: str | Path, x: str = "iteration")
 
     runs = {Path(d).name or str(d): read_metrics(d) for d in run_dirs}
     terms = sorted({k for rows in runs.values() for k in rows[0] if k.startswith("r_")})
-    panels = ["eval_success", "eval_gt_err", "reward", *terms]
+    robust = [ROBUST] if any(_series(rows, x, ROBUST)[0] for rows in runs.values()) else []
+    panels = ["eval_success", *robust, "eval_gt_err", "reward", *terms]
     ncol = 3
     nrow = math.ceil(len(panels) / ncol)
     fig, axes = plt.subplots(nrow, ncol, figsize=(5 * ncol, 3.2 * nrow), squeeze=False)
