@@ -61,7 +61,8 @@ def main() -> None:
         },
     )
     if (run / "checkpoints" / "last.pt").exists():
-        DistillTrainer(None, run, resume=True, show_progress=True).train()
+        threads = [f"threads={args.threads}", f"env.sim.nthread={args.threads}"]
+        DistillTrainer(None, run, resume=True, show_progress=True, overrides=threads).train()
     else:
         DistillTrainer(cfg, run, show_progress=True).train()
     held_out = expand_clips(("accad31_held_out",))
