@@ -202,7 +202,11 @@ PIPELINE_PRESETS: dict[str, PipelinePreset] = {
 # from the shipped robust unified policy (its observation normaliser frozen, a fresh critic fitted
 # alone first, as the robust experts were from theirs) and stops once it tracks under
 # perturbation; one distillation (75 % BC, 25 % DAgger: the best variant of Table 1) and its
-# fine-tune, with budgets scaled for the larger clip set; no baseline.
+# fine-tune, with budgets scaled for the larger clip set; no baseline. The students have the
+# paper's 1024-512 network: at equal samples it tracks the 31 takes under perturbation better than
+# the 512-256 one of the six-clip presets (results/accad31/stage2_student_size/), and the budgets
+# are in samples, so that a row does not depend on the machine's speed.
+_PAPER_NETWORK = {"actor_hidden": (1024, 512), "critic_hidden": (1024, 512)}
 _ACCAD31 = {
     "clips": ("accad31",),
     "dagger_ratios": (0.25,),
@@ -212,8 +216,8 @@ _ACCAD31 = {
         "ppo": {"critic_warmup_iterations": 20},
     },
     "expert_init": "robust_stage3_bc75_dagger25_ppo_seed0",
-    "distill": {"max_minutes": 40.0},
-    "finetune": {"max_minutes": 30.0},
+    "distill": {"max_minutes": 0.0, "max_iterations": 854, "policy": _PAPER_NETWORK},  # 7.0 M
+    "finetune": {"max_minutes": 0.0, "max_samples": 1_200_000, "policy": _PAPER_NETWORK},
     "baseline": False,
 }
 PIPELINE_PRESETS["accad31"] = merge(PIPELINE_PRESETS["robust"], _ACCAD31)
