@@ -12,6 +12,7 @@ from polymimic.configs import apply_overrides
 from polymimic.errors import UserError
 from polymimic.learn.config import make_config, make_distill_config
 from polymimic.learn.distill import DistillTrainer, ExpertBank
+from polymimic.learn.pipeline import PIPELINE_PRESETS
 from polymimic.learn.train import PPOTrainer
 
 
@@ -196,6 +197,16 @@ def test_smoke_pipeline_writes_table_and_plots(tmp_path, experts, capsys, monkey
     assert main(args) == 0
     assert not list((tmp_path / "runs").rglob("last.pt"))
     assert json.loads((out / "table1.json").read_text())["rows"] == before
+
+
+@pytest.mark.parametrize("name", sorted(PIPELINE_PRESETS))
+def test_every_row_of_a_preset_is_the_students_policy_class(name):
+    # a fine-tune loads its student's weights: another network size would fail at the end of
+    # stage 2; and the baseline is compared with the students at their size
+    pp = PIPELINE_PRESETS[name]
+    assert pp.finetune.policy == pp.distill.policy
+    assert pp.scratch.policy == pp.distill.policy
+    assert pp.finetune.env == pp.distill.env
 
 
 def test_pipeline_rejects_bad_ratio(tmp_path):

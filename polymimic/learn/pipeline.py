@@ -39,6 +39,7 @@ from polymimic.motion.clip import load_clip, save_clip
 from polymimic.motion.mirror import mirror_clip
 from polymimic.policy.checkpoint import slim_checkpoint
 from polymimic.policy.loader import load_policy
+from polymimic.policy.networks import PolicyConfig
 from polymimic.utils import atomic_write
 
 PAPER_RATIOS = (0.0, 0.25, 0.75)  # BC only; 75% BC + 25% DAgger; 25% BC + 75% DAgger
@@ -203,10 +204,11 @@ PIPELINE_PRESETS: dict[str, PipelinePreset] = {
 # alone first, as the robust experts were from theirs) and stops once it tracks under
 # perturbation; one distillation (75 % BC, 25 % DAgger: the best variant of Table 1) and its
 # fine-tune, with budgets scaled for the larger clip set; no baseline. The students have the
-# paper's 1024-512 network: at equal samples it tracks the 31 takes under perturbation better than
-# the 512-256 one of the six-clip presets (results/accad31/stage2_student_size/), and the budgets
-# are in samples, so that a row does not depend on the machine's speed.
-_PAPER_NETWORK = {"actor_hidden": (1024, 512), "critic_hidden": (1024, 512)}
+# paper's 1024-512 network (PolicyConfig's default): at equal samples it tracks the 31 takes
+# under perturbation better than the 512-256 one of the six-clip presets
+# (results/accad31/stage2_student_size/), and the budgets are in samples, so that a row does not
+# depend on the machine's speed.
+_PAPER_NETWORK = {k: getattr(PolicyConfig(), k) for k in ("actor_hidden", "critic_hidden")}
 _ACCAD31 = {
     "clips": ("accad31",),
     "dagger_ratios": (0.25,),
@@ -218,6 +220,7 @@ _ACCAD31 = {
     "expert_init": "robust_stage3_bc75_dagger25_ppo_seed0",
     "distill": {"max_minutes": 0.0, "max_iterations": 854, "policy": _PAPER_NETWORK},  # 7.0 M
     "finetune": {"max_minutes": 0.0, "max_samples": 1_200_000, "policy": _PAPER_NETWORK},
+    "scratch": {"policy": _PAPER_NETWORK},  # unused (no baseline), but the same policy class
     "baseline": False,
 }
 PIPELINE_PRESETS["accad31"] = merge(PIPELINE_PRESETS["robust"], _ACCAD31)
