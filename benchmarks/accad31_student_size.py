@@ -7,20 +7,17 @@ equal samples (results/accad31/stage2_student_size/: the release's run was this 
     python benchmarks/accad31_student_size.py RUN_FOLDER [--hidden 512 256]
         [--iterations 854] [--threads 2]
 
-Run from the checkout root (the config names results/accad31/experts/). Resumes with
-`polymimic train distill --resume --run RUN_FOLDER`; its metrics.csv and eval_best.json (16
+Run from the checkout root (the config names results/accad31/experts/). Run again to resume
+where RUN_FOLDER stopped; its metrics.csv and eval_best.json (16
 perturbed trials per clip, trial seed 0, every 25 iterations) are the result.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
-from polymimic.configs import from_dict, merge
-from polymimic.learn.config import DistillConfig
-from polymimic.learn.distill import DistillTrainer
+from _distill_variant import train, variant_config  # benchmarks/, the script's folder
 
 STAGE2 = Path("results/accad31/runs/stage2_bc75_dagger25_seed0/config.json")
 
@@ -32,18 +29,8 @@ def main() -> None:
     ap.add_argument("--iterations", type=int, default=854, help="8,192 samples each")
     ap.add_argument("--threads", type=int, default=2)
     args = ap.parse_args()
-    hidden = tuple(args.hidden)
-    cfg = merge(
-        from_dict(DistillConfig, json.loads(STAGE2.read_text())),
-        {
-            "policy": {"actor_hidden": hidden, "critic_hidden": hidden},
-            "max_minutes": 0.0,
-            "max_iterations": args.iterations,
-            "threads": args.threads,
-            "env": {"sim": {"nthread": args.threads}},
-        },
-    )
-    DistillTrainer(cfg, Path(args.run), show_progress=True).train()
+    cfg = variant_config(STAGE2, args.iterations, args.threads, hidden=tuple(args.hidden))
+    train(cfg, Path(args.run), args.threads)
 
 
 if __name__ == "__main__":

@@ -17,15 +17,13 @@ writes RUN_FOLDER/heldout_best.json and heldout_last.json.
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
-from polymimic.configs import from_dict, merge
+from _distill_variant import train, variant_config  # benchmarks/, the script's folder
+
 from polymimic.dataset import expand_clips
 from polymimic.eval.core import PerturbedEvalConfig
 from polymimic.eval.evaluate import evaluate_checkpoint, format_results, write_results
-from polymimic.learn.config import DistillConfig
-from polymimic.learn.distill import DistillTrainer
 
 STAGE2 = Path("results/accad31_leave_out/runs/stage2_bc75_dagger25_seed0/config.json")
 
@@ -40,36 +38,17 @@ def main() -> None:
     ap.add_argument("--expert", action="append", default=[], metavar="CLIP=CHECKPOINT")
     args = ap.parse_args()
     run = Path(args.run)
+    experts = dict(item.partition("=")[::2] for item in args.expert)
+    training = set(expand_clips(("accad31_train",)))
+    if unknown := sorted(set(experts) - training):
+        ap.error(f"--expert: not a training clip: {', '.join(unknown)}")
     hidden = tuple(args.hidden) if args.hidden else None
-    base = json.loads(STAGE2.read_text())
-    experts = dict(base["experts"])
-    for item in args.expert:
-        clip, _, path = item.partition("=")
-        if clip not in experts:
-            ap.error(f"--expert {item}: {clip} is not a training clip")
-        experts[clip] = path
-    cfg = merge(
-        from_dict(DistillConfig, base),
-        {
-            "experts": experts,
-            "seed": args.seed,
-            **({"policy": {"actor_hidden": hidden, "critic_hidden": hidden}} if hidden else {}),
-            "max_minutes": 0.0,
-            "max_iterations": args.iterations,
-            "threads": args.threads,
-            "env": {"seed": args.seed, "sim": {"nthread": args.threads}},
-        },
-    )
-    if (run / "checkpoints" / "last.pt").exists():
-        threads = [f"threads={args.threads}", f"env.sim.nthread={args.threads}"]
-        DistillTrainer(None, run, resume=True, show_progress=True, overrides=threads).train()
-    else:
-        DistillTrainer(cfg, run, show_progress=True).train()
-    held_out = expand_clips(("accad31_held_out",))
+    cfg = variant_config(STAGE2, args.iterations, args.threads, hidden, args.seed, experts)
+    train(cfg, run, args.threads)
     for name in ("best", "last"):
         results = evaluate_checkpoint(
             run / "checkpoints" / f"{name}.pt",
-            clips=list(held_out),
+            clips=list(expand_clips(("accad31_held_out",))),
             perturbed=PerturbedEvalConfig(trials=16, seed=0),
         )
         write_results(results, run / f"heldout_{name}")
