@@ -125,6 +125,14 @@ def test_distill_bad_inputs(tmp_path, experts):
         UserError, match="expert for 'walk' was trained at 1/60 s x 2, armature 0.15"
     ):
         DistillTrainer(cfg, tmp_path / "e")
+    # ... and so is one whose action means another PD target, or that the student cannot output
+    rescaled = ["env.residual_scale=0.25", "env.action_scale=1.0"]
+    with pytest.raises(UserError, match="expert for 'walk' acts by .* at .* rad per unit action"):
+        DistillTrainer(apply_overrides(_smoke_cfg(experts, 0.5), rescaled), tmp_path / "f")
+    narrower = ["env.action_clip=0.5"]
+    with pytest.raises(UserError, match="acts up to \\+-1, .* clips at \\+-0.5"):
+        DistillTrainer(apply_overrides(_smoke_cfg(experts, 0.5), narrower), tmp_path / "g")
+    assert not any((tmp_path / d).exists() for d in "efg")
 
 
 def test_smoke_pipeline_writes_table_and_plots(tmp_path, experts, capsys, monkeypatch):
@@ -297,6 +305,16 @@ def test_finetune_best_counts_only_policies_that_ppo_has_updated(tmp_path, exper
     t = PPOTrainer(cfg, tmp_path / "b", init_checkpoint=init, kind="finetune", show_progress=False)
     assert t.train()["best"]["iteration"] == 2
     assert (tmp_path / "b" / "checkpoints" / "best.pt").is_file()
+
+
+def test_a_warm_start_must_mean_the_same_pd_targets_by_its_actions(tmp_path, experts):
+    rescaled = ["env.residual_scale=0.25", "env.action_scale=1.0"]
+    cfg = make_config("tiny", rescaled, clips=("walk",))
+    with pytest.raises(UserError, match="acts by .* this run's env by .* other PD targets"):
+        PPOTrainer(cfg, tmp_path / "a", init_checkpoint=experts["walk"], show_progress=False)
+    # a wider action clip keeps the meaning of the actions it starts from
+    cfg = make_config("tiny", ["env.action_clip=2.0"], clips=("walk",))
+    PPOTrainer(cfg, tmp_path / "b", init_checkpoint=experts["walk"], show_progress=False)
 
 
 def test_pipeline_trains_a_missing_expert_from_a_warm_start_and_scores_held_out_clips(

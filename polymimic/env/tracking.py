@@ -87,6 +87,17 @@ class TrackingEnvConfig(Config):
     # where training episodes start: uniform in the clip, or where the policy fails
     adaptive_starts: S.AdaptiveStartConfig = param(factory=S.AdaptiveStartConfig)
 
+    @property
+    def action_rule(self) -> tuple[str, float]:
+        """What an action means: the PD target rule and its radians per unit action. Two
+        policies whose rules differ cannot label, warm-start or anchor each other."""
+        scale = self.residual_scale if self.action_mode == "residual" else self.action_scale
+        return self.action_mode, scale
+
+    def action_text(self) -> str:
+        mode, scale = self.action_rule
+        return f"{mode} PD targets at {scale:g} rad per unit action"
+
     def to_dict(self) -> dict:
         return to_dict(self)
 

@@ -18,6 +18,7 @@ import torch
 from polymimic.configs import apply_overrides
 from polymimic.dataset import resolve_clip
 from polymimic.env.factory import env_device, make_env, make_library
+from polymimic.env.tracking import TrackingEnvConfig
 from polymimic.errors import UserError
 from polymimic.eval.evaluate import evaluate_actor
 from polymimic.learn import distributed
@@ -49,11 +50,11 @@ def mirrored_source(clip: str) -> str:
 class ExpertBank:
     """Clip -> expert actor (each with its own normaliser); labels mixed batches per expert."""
 
-    def __init__(self, experts: dict[str, Actor], obs_layout: dict, sims: dict | None = None):
+    def __init__(self, experts: dict[str, Actor], obs_layout: dict, envs: dict | None = None):
         self.clip_names = list(experts)
         self.experts = [experts[c] for c in self.clip_names]
         self.obs_layout = obs_layout
-        self.sims = sims or {}  # clip -> the SimConfig its expert was trained with
+        self.envs = envs or {}  # clip -> the TrackingEnvConfig its expert was trained with
         for e in self.experts:
             e.eval()
 
@@ -61,7 +62,7 @@ class ExpertBank:
     def from_checkpoints(cls, paths: dict[str, str | Path]) -> ExpertBank:
         """``paths``: clip -> expert checkpoint, or ``mirror:<checkpoint>`` for a mirrored clip
         (taught by the mirror of the expert of the clip it mirrors)."""
-        experts, sims, first = {}, {}, None
+        experts, envs, first = {}, {}, None
         for clip, spec in paths.items():
             mirrored = isinstance(spec, str) and spec.startswith(MIRRORED)
             path = spec[len(MIRRORED) :] if mirrored else spec
@@ -76,17 +77,32 @@ class ExpertBank:
             check_obs_layout(expert.obs_layout, first.obs_layout, str(path), f"expert {first.path}")
             num_future = expert.trained_env_config.num_future
             experts[clip] = MirroredActor(expert.actor, num_future) if mirrored else expert.actor
-            sims[clip] = expert.trained_env_config.sim
-        return cls(experts, first.obs_layout, sims)
+            envs[clip] = expert.trained_env_config
+        return cls(experts, first.obs_layout, envs)
 
-    def check_physics(self, sim) -> None:
-        """Experts label the student's states: each must have been trained on this physics."""
-        for clip, theirs in self.sims.items():
-            if not sim.same_physics(theirs):
+    def check_env(self, env: TrackingEnvConfig) -> None:
+        """Experts label the student's states with their own actions: each must have been
+        trained on this physics and mean the same PD target by the same action, and the
+        student must be able to output the largest action an expert's env takes."""
+        sim = env.sim
+        for clip, theirs in self.envs.items():
+            if not sim.same_physics(theirs.sim):
                 raise UserError(
-                    f"the expert for '{clip}' was trained at {theirs.physics_text()}, this "
+                    f"the expert for '{clip}' was trained at {theirs.sim.physics_text()}, this "
                     f"distillation runs at {sim.physics_text()}: retrain the expert, or set "
                     "env.sim.timestep/substeps/armature to its values"
+                )
+            if theirs.action_rule != env.action_rule:
+                raise UserError(
+                    f"the expert for '{clip}' acts by {theirs.action_text()}, this "
+                    f"distillation's env by {env.action_text()}: set env.action_mode and its "
+                    "scale to the expert's"
+                )
+            if theirs.action_clip > env.action_clip:
+                raise UserError(
+                    f"the expert for '{clip}' acts up to +-{theirs.action_clip:g}, this "
+                    f"distillation's env clips at +-{env.action_clip:g}: set env.action_clip "
+                    f"to at least {theirs.action_clip:g}"
                 )
 
     def to(self, device: str | torch.device) -> ExpertBank:
@@ -136,7 +152,7 @@ class DistillTrainer(Trainer):
         self.bank = ExpertBank.from_checkpoints({c: cfg.experts[c] for c in cfg.clips})
         self.train_cfg = self._as_train_config()
         env_cfg = env_config_of(self.train_cfg)
-        self.bank.check_physics(env_cfg.sim)
+        self.bank.check_env(env_cfg)
         seed_offset = self._init_process(env_device(env_cfg), cfg.threads, cfg.seed)
         library = make_library(env_cfg, cfg.clips, cfg.clip_weights)
         self.env = make_env(env_cfg, library, cfg.num_envs, seed=env_cfg.seed + seed_offset)

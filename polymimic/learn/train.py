@@ -13,6 +13,7 @@ import torch
 
 from polymimic.configs import apply_overrides
 from polymimic.env.factory import env_device, make_env, make_library
+from polymimic.errors import UserError
 from polymimic.eval.evaluate import evaluate_actor
 from polymimic.learn import distributed
 from polymimic.learn.config import TrainConfig, config_from_dict, config_to_dict
@@ -102,6 +103,12 @@ class PPOTrainer(Trainer):
         """Start from another policy's actor (stage 3 from a distilled student)."""
         init = load_policy(path)
         check_obs_layout(init.obs_layout, self.obs_layout, init.path, "this environment")
+        theirs, mine = init.trained_env_config, self.env.config
+        if theirs.action_rule != mine.action_rule:
+            raise UserError(
+                f"{init.path} acts by {theirs.action_text()}, this run's env by "
+                f"{mine.action_text()}: its actor would drive other PD targets"
+            )
         self.actor.load_state_dict(init.actor.state_dict())
         if "critic" in init.data:
             self.critic.load_state_dict(init.data["critic"])
