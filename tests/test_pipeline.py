@@ -45,6 +45,32 @@ def test_expert_bank_routes_each_row_to_its_clip_expert(experts):
         torch.testing.assert_close(mean[rows], e.act(obs[rows])[0])
 
 
+def test_expert_labels_keep_each_experts_own_action_clip(experts):
+    import dataclasses
+
+    import torch
+
+    shipped = ExpertBank.from_checkpoints(experts)
+    first = shipped.clip_names[0]
+    envs = {c: dataclasses.replace(e, action_clip=0.01 if c == first else e.action_clip)
+            for c, e in shipped.envs.items()}  # fmt: skip
+    bank = ExpertBank(
+        dict(zip(shipped.clip_names, shipped.experts, strict=True)), shipped.obs_layout, envs
+    )
+    obs = 10 * torch.randn(64, bank.experts[0].obs_dim)
+    ids = torch.arange(64) % 2
+    raw, _ = shipped.label(obs, ids)
+    mean, _ = bank.label(obs, ids)
+    assert raw[ids == 0].abs().max() > 0.01  # the clamp has something to cut
+    assert mean[ids == 0].abs().max() <= 0.01
+    torch.testing.assert_close(mean[ids == 1], raw[ids == 1])
+    wide = torch.full((64, bank.experts[0].act_dim), 5.0)
+    assert bank.clamp(wide, ids)[ids == 0].max() == pytest.approx(0.01)
+    assert bank.clamp(wide, ids)[ids == 1].max() == pytest.approx(
+        envs[shipped.clip_names[1]].action_clip
+    )
+
+
 def test_a_mirrored_clip_is_labelled_by_the_mirror_of_its_clips_expert(experts, tmp_path):
     import torch
 

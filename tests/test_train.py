@@ -12,6 +12,7 @@ import pytest
 import torch
 
 from polymimic.cli import main
+from polymimic.errors import UserError
 from polymimic.learn.config import make_config
 from polymimic.learn.train import PPOTrainer
 from polymimic.policy.checkpoint import FORMAT, load_checkpoint
@@ -62,6 +63,18 @@ def test_eval_reproduces_the_saved_results(tmp_path, capsys):
     assert c["success"] == (c["gt_err_max"] <= 0.5)
     assert first["success"] == float(c["success"])
     assert (tmp_path / "e1.csv").read_text().startswith("clip,gt_err,gt_err_max,success")
+
+
+def test_a_resume_may_not_change_what_an_action_means(tmp_path):
+    cfg = make_config("tiny", ["max_iterations=2", "eval_every=1000"], clips=("walk",))
+    PPOTrainer(cfg, tmp_path / "a", show_progress=False).train()
+    other_mode = "absolute" if cfg.env.action_mode == "residual" else "residual"
+    rescaled = ["env.residual_scale=0.25", "env.action_scale=1.0"]
+    for changed in (rescaled, [f"env.action_mode={other_mode}"]):
+        with pytest.raises(UserError, match="last.pt acts by .* other PD targets"):
+            PPOTrainer(None, tmp_path / "a", resume=True, show_progress=False, overrides=changed)
+    wider = ["env.action_clip=2.0", "max_iterations=3"]  # the same actions, a wider clip
+    PPOTrainer(None, tmp_path / "a", resume=True, show_progress=False, overrides=wider).train()
 
 
 def test_resume_after_kill_loses_nothing_beyond_last_checkpoint(tmp_path):

@@ -11,6 +11,7 @@ trained on it by the negative log-likelihood of the expert action under its Gaus
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import torch
@@ -55,6 +56,10 @@ class ExpertBank:
         self.experts = [experts[c] for c in self.clip_names]
         self.obs_layout = obs_layout
         self.envs = envs or {}  # clip -> the TrackingEnvConfig its expert was trained with
+        # each expert's own action clip: a student that may clip wider still sees its labels
+        # and its driven actions as the expert's env would have applied them
+        clips = [self.envs[c].action_clip if c in self.envs else math.inf for c in self.clip_names]
+        self.action_clips = torch.tensor(clips)
         for e in self.experts:
             e.eval()
 
@@ -90,7 +95,7 @@ class ExpertBank:
                 raise UserError(
                     f"the expert for '{clip}' was trained at {theirs.sim.physics_text()}, this "
                     f"distillation runs at {sim.physics_text()}: retrain the expert, or set "
-                    "env.sim.timestep/substeps/armature to its values"
+                    "env.sim.timestep/substeps/armature/torque_limit to its values"
                 )
             if theirs.action_rule != env.action_rule:
                 raise UserError(
@@ -107,7 +112,13 @@ class ExpertBank:
 
     def to(self, device: str | torch.device) -> ExpertBank:
         self.experts = [e.to(device) for e in self.experts]
+        self.action_clips = self.action_clips.to(device)
         return self
+
+    def clamp(self, actions: torch.Tensor, clip_ids: torch.Tensor) -> torch.Tensor:
+        """``actions`` limited, row by row, to the action clip of the row's expert."""
+        bound = self.action_clips[clip_ids][:, None]
+        return torch.maximum(torch.minimum(actions, bound), -bound)
 
     @torch.no_grad()
     def label(self, obs: torch.Tensor, clip_ids: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -119,7 +130,7 @@ class ExpertBank:
             if rows.numel():
                 m, s = expert.act(obs[rows])
                 mean[rows], std[rows] = m, s
-        return mean, std
+        return self.clamp(mean, clip_ids), std
 
 
 class DistillTrainer(Trainer):
@@ -234,7 +245,8 @@ class DistillTrainer(Trainer):
             self.student.normalizer.update(obs)
             label, expert_std = self.bank.label(obs, self.env.clip_ids)
             self._add(obs, label)
-            expert_action = label + expert_std * torch.randn_like(label)
+            noisy = label + expert_std * torch.randn_like(label)
+            expert_action = self.bank.clamp(noisy, self.env.clip_ids)
             if n_student:
                 mean, std = self.student.act(obs)
                 if self.cfg.student_samples_actions:

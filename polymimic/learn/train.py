@@ -13,6 +13,7 @@ import torch
 
 from polymimic.configs import apply_overrides
 from polymimic.env.factory import env_device, make_env, make_library
+from polymimic.env.tracking import TrackingEnvConfig
 from polymimic.errors import UserError
 from polymimic.eval.evaluate import evaluate_actor
 from polymimic.learn import distributed
@@ -22,6 +23,16 @@ from polymimic.learn.trainer import Schedule, Trainer, to_cpu
 from polymimic.policy.checkpoint import check_obs_layout
 from polymimic.policy.loader import build_actor, build_critic, env_config_of, load_policy
 from polymimic.policy.networks import gaussian_log_prob, update_normalizers
+
+
+def _refuse_other_actions(theirs: TrackingEnvConfig, mine: TrackingEnvConfig, what) -> None:
+    """A policy trained on ``theirs`` must not run on ``mine`` if its actions would mean
+    other PD targets there."""
+    if theirs.action_rule != mine.action_rule:
+        raise UserError(
+            f"{what} acts by {theirs.action_text()}, this run's env by {mine.action_text()}: "
+            "its actor would drive other PD targets"
+        )
 
 
 class PPOTrainer(Trainer):
@@ -42,7 +53,11 @@ class PPOTrainer(Trainer):
         super().__init__(run_dir, show_progress)
         state = self._resume_state(resume)
         if state is not None:
-            cfg = apply_overrides(config_from_dict(state["config"]), overrides)
+            saved = config_from_dict(state["config"])
+            cfg = apply_overrides(saved, overrides)
+            # the resumed actor (and its KL anchor) keep acting as they were trained to
+            what = f"{self.run_dir / 'checkpoints' / 'last.pt'}"
+            _refuse_other_actions(env_config_of(saved), env_config_of(cfg), what)
             kind = state.get("kind", kind)
         self.cfg = cfg
         self.kind = kind
@@ -103,12 +118,7 @@ class PPOTrainer(Trainer):
         """Start from another policy's actor (stage 3 from a distilled student)."""
         init = load_policy(path)
         check_obs_layout(init.obs_layout, self.obs_layout, init.path, "this environment")
-        theirs, mine = init.trained_env_config, self.env.config
-        if theirs.action_rule != mine.action_rule:
-            raise UserError(
-                f"{init.path} acts by {theirs.action_text()}, this run's env by "
-                f"{mine.action_text()}: its actor would drive other PD targets"
-            )
+        _refuse_other_actions(init.trained_env_config, self.env.config, init.path)
         self.actor.load_state_dict(init.actor.state_dict())
         if "critic" in init.data:
             self.critic.load_state_dict(init.data["critic"])

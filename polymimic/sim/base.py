@@ -56,12 +56,21 @@ class SimConfig(Config):
         return self.timestep * self.substeps
 
     def same_physics(self, other: SimConfig) -> bool:
-        """Whether ``other`` simulates the same dynamics (rate and armature; threads aside)."""
+        """Whether ``other`` simulates the same dynamics (rate, armature, torque clamp; threads
+        aside)."""
         mine, theirs = (self.timestep, self.armature), (other.timestep, other.armature)
-        return self.substeps == other.substeps and all(map(math.isclose, mine, theirs))
+        same_clamp = (self.torque_limit is None) == (other.torque_limit is None) and (
+            self.torque_limit is None or math.isclose(self.torque_limit, other.torque_limit)
+        )
+        return (
+            self.substeps == other.substeps and same_clamp and all(map(math.isclose, mine, theirs))
+        )
 
     def physics_text(self) -> str:
-        return f"1/{1 / self.timestep:.0f} s x {self.substeps}, armature {self.armature:g}"
+        clamp = (
+            "" if self.torque_limit is None else f", torques clamped at {self.torque_limit:g} N m"
+        )
+        return f"1/{1 / self.timestep:.0f} s x {self.substeps}, armature {self.armature:g}{clamp}"
 
     def to_dict(self) -> dict:
         d = asdict(self)
