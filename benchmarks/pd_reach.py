@@ -23,8 +23,9 @@ Measured 2026-12-24 on the 31 ACCAD takes (root residual median 0.76-1.15 m g on
 at reach 0.5 rad a swinging leg of ``run`` (C03_Run, one 5 m/s stride) is out of reach on 85 %
 of its frames (the knees most often: 41 % of frames for R_Knee_y), of any other take on at most
 12 % (walk_to_run, walk_to_stand); at 1.0 rad on at most 3 % of any take's frames (run: 0 %).
-The run expert, trained at 0.5 rad, falls within 0.65 s on 15 of 16 perturbed trials
-(results/accad31/experts/run/eval_best.json).
+The run expert, trained at 0.5 rad, falls within 0.65 s on 15 of 16 perturbed trials; but
+training it on at 1.0 rad did not help (results/expert_ab_run_reach.md): the reach is not what
+it lacks first.
 """
 
 from __future__ import annotations
