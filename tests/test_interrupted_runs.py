@@ -159,7 +159,7 @@ def test_a_diverging_distillation_saves_nothing_non_finite(tmp_path):
 
     cfg = make_distill_config(
         "smoke",
-        ["lr=1e30", "env.num_future=2"],
+        ["lr=1e30", "env.num_future=2", "env.action_mode=residual"],
         clips=("walk",),
         experts={"walk": str(SHIPPED_EXPERTS / "walk.pt")},
     )
