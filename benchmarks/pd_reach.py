@@ -24,8 +24,8 @@ at reach 0.5 rad a swinging leg of ``run`` (C03_Run, one 5 m/s stride) is out of
 of its frames (the knees most often: 41 % of frames for R_Knee_y), of any other take on at most
 12 % (walk_to_run, walk_to_stand); at 1.0 rad on at most 3 % of any take's frames (run: 0 %).
 The run expert, trained at 0.5 rad, falls within 0.65 s on 15 of 16 perturbed trials; but
-training it on at 1.0 rad did not help (results/expert_ab_run_reach.md): the reach is not what
-it lacks first.
+training it on at 1.0 rad alone did not help; at 1.0 rad with a 0.5 m training termination it
+tracks (results/expert_ab_run_reach.md).
 """
 
 from __future__ import annotations
