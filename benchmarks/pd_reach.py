@@ -49,11 +49,12 @@ LEG_HINGES = {
 FOOT_COLUMNS = {"L_": [0, 1], "R_": [2, 3]}  # Clip.foot_contacts: L_Ankle, L_Toe, R_Ankle, R_Toe
 
 
-def needed_target_offsets(model: mujoco.MjModel, clip: Clip) -> tuple[np.ndarray, np.ndarray]:
+def needed_target_offsets(
+    model: mujoco.MjModel, control_dt: float, clip: Clip
+) -> tuple[np.ndarray, np.ndarray]:
     """At frames 1..T-2: (T - 2, 69) rad, the PD target each hinge needs minus the next
     reference frame's angle (what a residual action must add), and (T - 2,) the root's
     residual force over m g (what the floor contacts of ``mj_inverse`` leave unsupported)."""
-    control_dt = model.opt.timestep * TrackingEnvConfig().sim.substeps
     if not np.isclose(1.0 / clip.fps, control_dt):
         raise SystemExit(f"clip at {clip.fps:g} fps; the next frame must be the next control step")
     data = mujoco.MjData(model)
@@ -76,10 +77,8 @@ def reach_row(name: str, clip: Clip, offsets: np.ndarray, residual: np.ndarray, 
     need = np.abs(offsets)
     out = need > reach
     swing_out = np.zeros(len(need), dtype=bool)  # some hinge of a swinging leg out of reach
-    swing_frames = 0
     for side, hinges in LEG_HINGES.items():
         swing = ~clip.foot_contacts[1:-1, FOOT_COLUMNS[side]].any(axis=1)
-        swing_frames += int(swing.sum())
         swing_out |= swing & out[:, hinges].any(axis=1)
     worst = int(np.argmax(out.mean(axis=0)))
     legs = np.concatenate(list(LEG_HINGES.values()))
@@ -89,7 +88,6 @@ def reach_row(name: str, clip: Clip, offsets: np.ndarray, residual: np.ndarray, 
         "any": float(out.any(axis=1).mean()),
         "any_2x": float((need > 2 * reach).any(axis=1).mean()),
         "swing_leg": float(swing_out.mean()),
-        "swing_leg_frames": swing_frames,
         "legs_max_rad": float(need[:, legs].max()),
         "worst_hinge": humanoid.JOINT_NAMES[worst],
         "worst_share": float(out[:, worst].mean()),
@@ -115,7 +113,9 @@ def main() -> None:
           "  root residual (median, m g)")  # fmt: skip
     for name in expand_clips(args.clips):
         clip = load_clip(resolve_clip(name))
-        r = reach_row(name, clip, *needed_target_offsets(model, clip), args.reach)
+        r = reach_row(
+            name, clip, *needed_target_offsets(model, env.sim.control_dt, clip), args.reach
+        )
         print(
             f"{r['clip']:18s} {r['frames']:6d}  {r['any']:.2f}  {r['any_2x']:.2f}    "
             f"{r['swing_leg']:.2f}       {r['legs_max_rad']:5.2f}        "

@@ -118,7 +118,7 @@ class ExpertBank:
     def clamp(self, actions: torch.Tensor, clip_ids: torch.Tensor) -> torch.Tensor:
         """``actions`` limited, row by row, to the action clip of the row's expert."""
         bound = self.action_clips[clip_ids][:, None]
-        return torch.maximum(torch.minimum(actions, bound), -bound)
+        return actions.clamp(-bound, bound)
 
     @torch.no_grad()
     def label(self, obs: torch.Tensor, clip_ids: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

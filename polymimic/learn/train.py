@@ -56,8 +56,8 @@ class PPOTrainer(Trainer):
             saved = config_from_dict(state["config"])
             cfg = apply_overrides(saved, overrides)
             # the resumed actor (and its KL anchor) keep acting as they were trained to
-            what = f"{self.run_dir / 'checkpoints' / 'last.pt'}"
-            _refuse_other_actions(env_config_of(saved), env_config_of(cfg), what)
+            last = self.ckpt_dir / "last.pt"
+            _refuse_other_actions(env_config_of(saved), env_config_of(cfg), last)
             kind = state.get("kind", kind)
         self.cfg = cfg
         self.kind = kind
