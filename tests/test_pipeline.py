@@ -549,3 +549,30 @@ def test_pipeline_refuses_a_run_whose_expert_file_was_released_again(tmp_path, e
             refused()
     with pytest.raises(UserError, match="other expert files than those of walk"):
         released_row(job, out, "stage2", 0)
+
+
+def test_an_outside_experts_row_is_evaluated_once_per_file_and_trial_count(
+    tmp_path, experts, monkeypatch
+):
+    from polymimic.learn import pipeline
+
+    calls = []
+
+    def fake_evaluate(path, clips, perturbed):
+        calls.append((Path(path).read_bytes()[:8], perturbed))
+        clip = clips[0]
+        return {"success": 1.0, "gt_err": 0.05, "samples": 10, "iteration": 1,
+                "clips": {clip: {"success": 1.0, "gt_err": 0.05}}}  # fmt: skip
+
+    monkeypatch.setattr(pipeline, "evaluate_checkpoint", fake_evaluate)
+    expert = tmp_path / "walk.pt"
+    shutil.copyfile(experts["walk"], expert)
+    runs = tmp_path / "runs"
+    row = pipeline._outside_expert_row(expert, "walk", runs, 16, "p16")
+    assert pipeline._outside_expert_row(expert, "walk", runs, 16, "p16") == row
+    assert len(calls) == 1  # a resumed pipeline reads the row back
+    pipeline._outside_expert_row(expert, "walk", runs, 4, "p4")
+    assert len(calls) == 2  # another trial count is another row
+    shutil.copyfile(experts["swing"], expert)  # released again under the same path
+    pipeline._outside_expert_row(expert, "walk", runs, 4, "p4")
+    assert len(calls) == 3

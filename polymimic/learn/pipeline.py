@@ -322,6 +322,25 @@ def _expert_path(experts_dir: Path, clip: str) -> Path | None:
     return None
 
 
+def _outside_expert_row(path: Path, clip: str, runs_dir: Path, eval_trials: int, perturbed) -> dict:
+    """The Table 1 row of an expert this pipeline did not train, evaluated once per file:
+    kept in ``runs_dir/expert_rows/`` under the file's sha256, so that a resumed pipeline does
+    not evaluate every expert again (and a file released again under the same path is)."""
+    cache = runs_dir / "expert_rows" / f"{clip}.json"
+    digest = _sha256(path)
+    if cache.is_file():
+        stored = json.loads(cache.read_text())
+        if (stored.get("sha256"), stored.get("eval_trials")) == (digest, eval_trials):
+            return stored["row"]
+    results = evaluate_checkpoint(path, clips=[clip], perturbed=perturbed)
+    row = {**_eval_row(results), "samples": results["samples"], "seed": 0}
+    row["best_iteration"] = results["iteration"]
+    cache.parent.mkdir(parents=True, exist_ok=True)
+    text = json.dumps({"sha256": digest, "eval_trials": eval_trials, "row": row})
+    cache.write_text(text)
+    return json.loads(text)["row"]  # as a resume reads it back (tuples become lists)
+
+
 def _display_path(path) -> str:
     """A path as Table 1 prints it: relative to the working directory when inside it."""
     p = Path(str(path))
@@ -730,9 +749,7 @@ def run_pipeline(
             saved = path.parent / path.stem / ROW_FILE
             row = json.loads(saved.read_text()) if saved.is_file() else None
             if row is None or row.get("eval_trials", 0) != pp.eval_trials:
-                results = evaluate_checkpoint(path, clips=[clip], perturbed=perturbed)
-                row = {**_eval_row(results), "samples": results["samples"], "seed": 0}
-                row["best_iteration"] = results["iteration"]
+                row = _outside_expert_row(path, clip, runs_dir, pp.eval_trials, perturbed)
             rows.setdefault(f"Stage 1: Expert {clip}", []).append(row)
         expert_paths[clip] = path
 
