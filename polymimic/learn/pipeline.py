@@ -207,8 +207,12 @@ PIPELINE_PRESETS: dict[str, PipelinePreset] = {
 # paper's 1024-512 network (PolicyConfig's default): at equal samples it tracks the 31 takes
 # under perturbation better than the 512-256 one of the six-clip presets
 # (results/accad31/stage2_student_size/), and the budgets are in samples, so that a row does not
-# depend on the machine's speed.
+# depend on the machine's speed. The students clip actions at 2, not 1: four released experts
+# (run, cartwheel, walk_leap_walk, run_to_stand) track only with that reach, from a continuation
+# at a 0.5 m training termination (results/expert_ab_run_reach.md), and a student must be able
+# to output what its experts do (ExpertBank.check_env).
 _PAPER_NETWORK = {k: getattr(PolicyConfig(), k) for k in ("actor_hidden", "critic_hidden")}
+_STUDENT_ENV = {"action_clip": 2.0}
 _ACCAD31 = {
     "clips": ("accad31",),
     "dagger_ratios": (0.25,),
@@ -218,8 +222,18 @@ _ACCAD31 = {
         "ppo": {"critic_warmup_iterations": 20},
     },
     "expert_init": "robust_stage3_bc75_dagger25_ppo_seed0",
-    "distill": {"max_minutes": 0.0, "max_iterations": 854, "policy": _PAPER_NETWORK},  # 7.0 M
-    "finetune": {"max_minutes": 0.0, "max_samples": 1_200_000, "policy": _PAPER_NETWORK},
+    "distill": {  # 7.0 M samples
+        "max_minutes": 0.0,
+        "max_iterations": 854,
+        "policy": _PAPER_NETWORK,
+        "env": _STUDENT_ENV,
+    },
+    "finetune": {
+        "max_minutes": 0.0,
+        "max_samples": 1_200_000,
+        "policy": _PAPER_NETWORK,
+        "env": _STUDENT_ENV,
+    },
     "scratch": {"policy": _PAPER_NETWORK},  # unused (no baseline), but the same policy class
     "baseline": False,
 }
