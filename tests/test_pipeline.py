@@ -559,7 +559,7 @@ def test_an_outside_experts_row_is_evaluated_once_per_file_and_trial_count(
     calls = []
 
     def fake_evaluate(path, clips, perturbed):
-        calls.append((Path(path).read_bytes()[:8], perturbed))
+        calls.append(perturbed)
         clip = clips[0]
         return {"success": 1.0, "gt_err": 0.05, "samples": 10, "iteration": 1,
                 "clips": {clip: {"success": 1.0, "gt_err": 0.05}}}  # fmt: skip
