@@ -165,7 +165,7 @@ def _adapt(args, policy, run_takes, results: dict, perturbed, out: Path) -> dict
 
 def _cmd_track(args) -> None:
     from polymimic.configs import to_dict
-    from polymimic.dataset import demo_policy
+    from polymimic.dataset import track_policy
     from polymimic.policy.loader import load_policy
     from polymimic.track import LIMITS, adapt_config, evaluate_clips, verdict
 
@@ -177,7 +177,7 @@ def _cmd_track(args) -> None:
         raise UserError(f"--out {out}: holds an earlier adaptation ({out / 'adapt'}); remove it "
                         "or choose another --out")  # fmt: skip
     perturbed = _perturbed(args)
-    ckpt = args.checkpoint or demo_policy()[1]
+    ckpt = args.checkpoint or track_policy()
     policy = load_policy(ckpt, backend="cpu")
     if args.adapt is not None:  # its settings refused now, not after the evaluation
         args.preset = args.preset or "robust"
@@ -248,7 +248,8 @@ def add_commands(sub) -> None:
     t.add_argument(
         "--checkpoint",
         type=checkpoint_arg,
-        help="a checkpoint file or released model (default: Table 1's best unified policy)",
+        help="a checkpoint file or released model (default: the released ACCAD-31 policy, "
+        "`accad31`: polymimic/models/released.toml names it)",
     )
     t.add_argument(
         "--trials", type=int, default=DEFAULT_TRIALS,

@@ -6,7 +6,13 @@ import argparse
 import json
 from pathlib import Path
 
-from polymimic.dataset import SHIPPED_EXPERTS, demo_policy, released_models, resolve_checkpoint
+from polymimic.dataset import (
+    SHIPPED_EXPERTS,
+    demo_policy,
+    released_models,
+    resolve_checkpoint,
+    track_policy,
+)
 from polymimic.errors import UserError
 from polymimic.utils import check_output_dir, check_output_file, remove_stale_tmp
 
@@ -250,7 +256,7 @@ def _cmd_demo(args) -> None:
 
 def _cmd_models(args) -> None:
     models = released_models()
-    demo = demo_policy()[1]
+    demo, track = demo_policy()[1], track_policy()
     if args.json:
         rows = [{"name": m.name, "kind": m.kind, "path": str(m.path)} for m in models.values()]
         print(json.dumps(rows, indent=2))
@@ -258,7 +264,7 @@ def _cmd_models(args) -> None:
     width = max(len(name) for name in models)
     print(f"{'name':<{width}}  {'kind':<7}  path")
     for m in models.values():
-        note = "  (the demo's)" if m.path == demo else ""
+        note = {demo: "  (the demo's)", track: "  (track's)"}.get(m.path, "")
         print(f"{m.name:<{width}}  {m.kind:<7}  {m.path}{note}")
 
 

@@ -219,3 +219,12 @@ def demo_policy() -> tuple[str, Path]:
     (its Table 1 experiment, its checkpoint path)."""
     demo = tomllib.loads(_RELEASED_INDEX.read_text())["demo"]
     return demo["experiment"], released_models()[demo["model"]].path
+
+
+def track_policy() -> Path:
+    """The unified policy `polymimic track` runs by default, as named by the released-models
+    index: the one trained on the most motion (the demo's where the index names none)."""
+    index = tomllib.loads(_RELEASED_INDEX.read_text())
+    if "track" not in index:
+        return demo_policy()[1]
+    return released_models()[index["track"]["model"]].path

@@ -19,6 +19,10 @@ RELEASED_UNIFIED = sorted(
     p for p in UNIFIED.glob("*.pt") if (UNIFIED / p.stem / "eval.json").is_file()
 )
 RELEASED = EXPERTS + RELEASED_UNIFIED
+INDEX = tomllib.loads((UNIFIED.parent / "released.toml").read_text())
+TRACK = INDEX["track"]  # the ACCAD-31 policy `polymimic track` runs (issue 14)
+# the six-clip policies of Table 1, which issue 13's goals hold for
+TABLE1_UNIFIED = [p for p in RELEASED_UNIFIED if p.stem != TRACK["model"]]
 
 
 @pytest.mark.parametrize("path", RELEASED, ids=[p.stem for p in RELEASED])
@@ -47,7 +51,7 @@ def test_experts_meet_the_goals():
     assert saved["clips"]["walk"]["gt_err"] <= 0.06
 
 
-@pytest.mark.parametrize("path", RELEASED_UNIFIED, ids=[p.stem for p in RELEASED_UNIFIED])
+@pytest.mark.parametrize("path", TABLE1_UNIFIED, ids=[p.stem for p in TABLE1_UNIFIED])
 def test_released_unified_policy_meets_the_goals(path):
     """Issue 13: nominal success 1 with gt_err <= 0.05 m over the six clips, and robust success
     >= 0.98 over 32 trials per clip of a seed that neither chose the checkpoint nor made Table 1."""
@@ -88,7 +92,25 @@ def test_committed_table1_row_reproduces_with_polymimic_eval(row, assert_reprodu
     assert fresh["gt_err"] == pytest.approx(float(row["gt_err"]), abs=1e-3)
 
 
-DEMO = tomllib.loads((UNIFIED.parent / "released.toml").read_text())["demo"]
+def test_track_policy_is_the_accad31_release_with_its_evaluations():
+    """The shipped ACCAD-31 policy is its results/ checkpoint byte for byte, covers all 31
+    takes, and its committed evaluations are what issue 14's note reports: 30 of 31 takes
+    tracked nominally, robust 0.948 over 16 trials of trial seed 1 (issue 14's >= 0.95 per
+    take is not met yet; this pins the release against a worse replacement)."""
+    from polymimic.dataset import track_policy
+
+    ckpt = track_policy()
+    assert ckpt == UNIFIED / f"{TRACK['model']}.pt"
+    assert ckpt.read_bytes() == (ROOT / TRACK["source"]).read_bytes()
+    folder = UNIFIED / TRACK["model"]
+    nominal = json.loads((folder / "eval.json").read_text())
+    assert len(nominal["clips"]) == 31 and nominal["success"] >= 30 / 31
+    r = json.loads((folder / "eval_robust.json").read_text())
+    assert r["perturbed_eval"]["trials"] >= 16 and r["perturbed_eval"]["seed"] != 0
+    assert set(r["clips"]) == set(nominal["clips"]) and r["robust_success"] >= 0.94
+
+
+DEMO = INDEX["demo"]
 DEMO_TABLE = ROOT / DEMO.get("table", "results/table1.csv")  # the table the demo is the best of
 
 
