@@ -223,8 +223,6 @@ def demo_policy() -> tuple[str, Path]:
 
 def track_policy() -> Path:
     """The unified policy `polymimic track` runs by default, as named by the released-models
-    index: the one trained on the most motion (the demo's where the index names none)."""
-    index = tomllib.loads(_RELEASED_INDEX.read_text())
-    if "track" not in index:
-        return demo_policy()[1]
-    return released_models()[index["track"]["model"]].path
+    index: the one trained on the most motion."""
+    track = tomllib.loads(_RELEASED_INDEX.read_text())["track"]
+    return released_models()[track["model"]].path

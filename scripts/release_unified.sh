@@ -6,7 +6,7 @@
 #                          reproduces
 #   NAME/eval_robust.json  32 perturbed trials of seed 1, a seed that neither picked the
 #                          checkpoint nor made Table 1 (both use seed 0): the reported figure
-# `polymimic demo` and `polymimic track` run the model that polymimic/models/released.toml names.
+# `polymimic demo` runs the model that polymimic/models/released.toml names in [demo].
 set -euo pipefail
 cd "$(dirname "$0")/.."
 slug=$1; table=${2:-results/table1_robust}; name=${3:-robust_$slug}
