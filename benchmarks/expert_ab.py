@@ -57,15 +57,16 @@ def main() -> None:
     results = {}
     for name, overrides in arms.items():
         if args.only in (None, name):
-            results[name] = _train_arm(base, overrides, ckpt, Path(args.runs) / args.clip / name)
+            results[name] = train_arm(base, overrides, ckpt, Path(args.runs) / args.clip / name)
     if args.only is not None:
         return
     perturbed = PerturbedEvalConfig(trials=args.trials, seed=args.trial_seed)
-    lines = [_line("release (warm start)", "", evaluate_checkpoint(ckpt, perturbed=perturbed), "")]
+    release = evaluate_checkpoint(ckpt, perturbed=perturbed)
+    lines = [table_line("release (warm start)", "", release, "")]
     for name, (best, summary) in results.items():
         spent = f"{summary['samples'] / 1e6:.2f} M samples, {summary['wall_s'] / 60:.1f} min"
         r = evaluate_checkpoint(best, perturbed=perturbed)
-        lines.append(_line(name, " ".join(arms[name]), r, spent))
+        lines.append(table_line(name, " ".join(arms[name]), r, spent))
     print(f"\n{args.clip}: best checkpoint of each arm; robust = {args.trials} perturbed trials, "
           f"trial seed {args.trial_seed}")  # fmt: skip
     print("| arm | overrides | nominal success; gt_err | robust success | robust gt_err | "
@@ -73,9 +74,10 @@ def main() -> None:
     print("\n".join(lines))
 
 
-def _train_arm(base: TrainConfig, overrides: list[str], ckpt: Path, run: Path):
-    """Train (or resume, or find finished) one arm; its best checkpoint and training summary.
-    A run folder made with other overrides is an error, not silently reused."""
+def train_arm(base: TrainConfig, overrides: list[str], ckpt: Path, run: Path, kind="expert"):
+    """Train (or resume, or find finished) one arm of ``kind`` from ``ckpt``; its best
+    checkpoint and training summary. A run folder made with other overrides is an error, not
+    silently reused."""
     warm = run.parent / f"{run.parent.name}_warm_start.pt"
     warm.parent.mkdir(parents=True, exist_ok=True)
     if not warm.is_file():
@@ -86,13 +88,13 @@ def _train_arm(base: TrainConfig, overrides: list[str], ckpt: Path, run: Path):
         summary = json.loads((run / "summary.json").read_text())
     else:
         resume = status == "partial"
-        trainer = PPOTrainer(None if resume else cfg, run, resume=resume, kind="expert",
+        trainer = PPOTrainer(None if resume else cfg, run, resume=resume, kind=kind,
                              init_checkpoint=None if resume else warm)  # fmt: skip
         summary = trainer.train()
     return run / "checkpoints" / "best.pt", summary
 
 
-def _line(arm: str, overrides: str, r: dict, spent: str) -> str:
+def table_line(arm: str, overrides: str, r: dict, spent: str) -> str:
     return (f"| {arm} | {overrides} | {r['success']:.2f}; {r['gt_err']:.4f} m | "
             f"{r['robust_success']:.3f} | {r['robust_gt_err']:.4f} m | {spent} |")  # fmt: skip
 

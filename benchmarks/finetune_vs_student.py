@@ -22,14 +22,17 @@ from polymimic.eval.core import PerturbedEvalConfig
 from polymimic.eval.evaluate import evaluate_checkpoint
 
 
+def student_of(table: Path, row: str) -> Path:
+    """The distilled student (stage 2 checkpoint) that the stage-3 row ``row`` started from."""
+    return table / "checkpoints" / (row.replace("stage3_", "stage2_").replace("_ppo", "") + ".pt")
+
+
 def pairs(table: Path) -> list[tuple[str, Path, Path]]:
     """(row, student, end of budget) for every stage-3 release with its end-of-budget copy."""
     out = []
     for end in sorted((table / "checkpoints").glob("stage3_*_end.pt")):
         row = end.name.removesuffix("_end.pt")
-        student = (
-            table / "checkpoints" / (row.replace("stage3_", "stage2_").replace("_ppo", "") + ".pt")
-        )
+        student = student_of(table, row)
         if student.is_file():
             out.append((row, student, end))
     return out
