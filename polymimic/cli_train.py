@@ -167,6 +167,8 @@ def _cmd_train_distill(args) -> None:
     if args.resume:
         if not args.run:
             raise UserError("--resume needs the --run folder to continue")
+        if args.init:
+            raise UserError("--init starts a new run from a policy; --resume continues --run")
         summary = DistillTrainer(None, Path(args.run), resume=True, overrides=args.set).train()
         _report(summary, Path(args.run))
         return
@@ -180,7 +182,7 @@ def _cmd_train_distill(args) -> None:
     cfg = make_distill_config(args.preset, args.set, **fields)
     cfg.validate()
     run = Path(args.run or "runs/distill")
-    _report(DistillTrainer(cfg, run).train(), run)
+    _report(DistillTrainer(cfg, run, init_checkpoint=args.init).train(), run)
 
 
 def _cmd_pipeline(args) -> None:
@@ -351,6 +353,13 @@ def add_commands(sub) -> None:
     td.add_argument("--preset", default="cpu", help="cpu | paper | smoke")
     td.add_argument("--run")
     td.add_argument("--resume", action="store_true", help="continue the run in --run")
+    td.add_argument(
+        "--init",
+        type=checkpoint_arg,
+        help="warm start: the student begins as this policy's actor (weights and normaliser), "
+        "e.g. a released unified policy after some of its experts improved; with --set "
+        "warmup_iterations=0 it is student-driven from the first iteration",
+    )
     _add_set(td, "e.g. --set lr=1e-4 --set env.start_prob=0.5")
     td.set_defaults(func=_cmd_train_distill)
 

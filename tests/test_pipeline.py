@@ -116,6 +116,30 @@ def test_pipeline_mirror_adds_each_clips_mirror_to_stages_2_and_3(tmp_path):
     }
 
 
+def test_a_warm_started_distillation_begins_as_its_init_policy(tmp_path, experts):
+    import torch
+
+    from polymimic.configs import merge
+
+    cfg = _smoke_cfg(experts, 0.5)
+    cfg.num_envs = 8
+    DistillTrainer(cfg, tmp_path / "first", show_progress=False).train()
+    init = tmp_path / "first" / "checkpoints" / "last.pt"
+    trainer = DistillTrainer(
+        merge(cfg, {"seed": 1}), tmp_path / "warm", show_progress=False, init_checkpoint=init
+    )
+    want = torch.load(init, weights_only=False)["actor"]
+    got = trainer.student.state_dict()
+    assert set(got) == set(want) and all(torch.equal(got[k], want[k]) for k in want)
+    assert trainer.payload()["init_checkpoint"] == str(init)
+    # an actor of another shape is refused in one line, before any weight is copied
+    other = merge(cfg, {"policy": {"actor_hidden": (16,)}})
+    with pytest.raises(UserError, match=r"hidden units, activation.*policy.actor_hidden"):
+        DistillTrainer(other, tmp_path / "other", show_progress=False, init_checkpoint=init)
+    resume = ["train", "distill", "--resume", "--run", str(tmp_path / "warm")]
+    assert main([*resume, "--init", str(init)]) == 2  # --init starts a run, --resume goes on
+
+
 def test_distill_warmup_then_dagger_mix(tmp_path, experts):
     cfg = _smoke_cfg(experts, 0.75)
     cfg.num_envs = 8

@@ -140,7 +140,9 @@ class DistillTrainer(Trainer):
     normaliser moments merged across ranks; rank 0 evaluates, logs and checkpoints.
     ``resume=True`` continues from ``checkpoints/last.pt`` (student, optimiser, counters, wall
     time, best); the aggregation dataset is not checkpointed (gigabytes) and refills from the
-    resumed student's rollouts.
+    resumed student's rollouts. ``init_checkpoint`` starts the student from another
+    policy's actor (weights and normaliser): a refresh of a released student after some of its
+    experts improved, without the BC warm-up of a student from random weights.
     """
 
     bar_metrics = {"nll": "nll"}
@@ -152,9 +154,12 @@ class DistillTrainer(Trainer):
         show_progress: bool = True,
         resume: bool = False,
         overrides: list[str] | None = None,
+        init_checkpoint: str | Path | None = None,
     ):
         super().__init__(run_dir, show_progress)
         state = self._resume_state(resume)
+        # the warm start's path, kept in every checkpoint of the run (also after a resume)
+        self.init_checkpoint = str(init_checkpoint or (state or {}).get("init_checkpoint", ""))
         if state is not None:
             config = distill_config_from_dict(json.loads(state["distill_config"]))
             cfg = apply_overrides(config, overrides)  # e.g. a longer max_minutes
@@ -173,6 +178,8 @@ class DistillTrainer(Trainer):
         self.bank.to(self.device)
         # built on the CPU (the same initial weights for a seed on any device), then moved
         self.student = build_actor(cfg.policy, self.env.obs_dim, self.env.act_dim)
+        if init_checkpoint is not None:
+            self._init_from(init_checkpoint, env_cfg)
         self.student.to(self.device)
         self.opt = torch.optim.Adam(self.student.net.parameters(), lr=cfg.lr)
         d = cfg.dataset_size
@@ -184,6 +191,27 @@ class DistillTrainer(Trainer):
             self._resume(state)
         distributed.broadcast_module(self.student)
         self._open_run_folder(resumed=state is not None)
+
+    def _init_from(self, path: str | Path, env_cfg: TrackingEnvConfig) -> None:
+        init = load_policy(path)
+        check_obs_layout(init.obs_layout, self.env.obs_layout, init.path, "this distillation")
+        if init.trained_env_config.action_rule != env_cfg.action_rule:
+            raise UserError(
+                f"{init.path} acts by {init.trained_env_config.action_text()}, this "
+                f"distillation's env by {env_cfg.action_text()}: its actor would drive other "
+                "PD targets"
+            )
+
+        def arch(p):
+            return list(p.actor_hidden), p.activation
+
+        if arch(self.cfg.policy) != arch(init.policy_config):
+            raise UserError(
+                f"{init.path} has an actor of {arch(init.policy_config)} (hidden units, "
+                f"activation), this student {arch(self.cfg.policy)}: set policy.actor_hidden "
+                "and policy.activation to match"
+            )
+        self.student.load_state_dict(init.actor.state_dict())  # weights, normaliser, std
 
     @property
     def schedule(self) -> Schedule:
@@ -305,6 +333,7 @@ class DistillTrainer(Trainer):
             "clips": list(self.cfg.clips),
             "obs_layout": self.env.obs_layout,
             "sim": self.env.sim_info,
+            **({"init_checkpoint": self.init_checkpoint} if self.init_checkpoint else {}),
             "actor": to_cpu(self.student.state_dict()),
             "opt": to_cpu(self.opt.state_dict()),
         }
