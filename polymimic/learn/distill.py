@@ -30,6 +30,7 @@ from polymimic.learn.config import (
     distill_config_from_dict,
 )
 from polymimic.learn.ppo import check_finite
+from polymimic.learn.train import refuse_other_actions
 from polymimic.learn.trainer import Schedule, Trainer, to_cpu
 from polymimic.motion.clip import load_clip
 from polymimic.policy.checkpoint import check_obs_layout
@@ -195,12 +196,7 @@ class DistillTrainer(Trainer):
     def _init_from(self, path: str | Path, env_cfg: TrackingEnvConfig) -> None:
         init = load_policy(path)
         check_obs_layout(init.obs_layout, self.env.obs_layout, init.path, "this distillation")
-        if init.trained_env_config.action_rule != env_cfg.action_rule:
-            raise UserError(
-                f"{init.path} acts by {init.trained_env_config.action_text()}, this "
-                f"distillation's env by {env_cfg.action_text()}: its actor would drive other "
-                "PD targets"
-            )
+        refuse_other_actions(init.trained_env_config, env_cfg, init.path)
 
         def arch(p):
             return list(p.actor_hidden), p.activation

@@ -25,7 +25,7 @@ from polymimic.policy.loader import build_actor, build_critic, env_config_of, lo
 from polymimic.policy.networks import gaussian_log_prob, update_normalizers
 
 
-def _refuse_other_actions(theirs: TrackingEnvConfig, mine: TrackingEnvConfig, what) -> None:
+def refuse_other_actions(theirs: TrackingEnvConfig, mine: TrackingEnvConfig, what) -> None:
     """A policy trained on ``theirs`` must not run on ``mine`` if its actions would mean
     other PD targets there."""
     if theirs.action_rule != mine.action_rule:
@@ -57,7 +57,7 @@ class PPOTrainer(Trainer):
             cfg = apply_overrides(saved, overrides)
             # the resumed actor (and its KL anchor) keep acting as they were trained to
             last = self.ckpt_dir / "last.pt"
-            _refuse_other_actions(env_config_of(saved), env_config_of(cfg), last)
+            refuse_other_actions(env_config_of(saved), env_config_of(cfg), last)
             kind = state.get("kind", kind)
         self.cfg = cfg
         self.kind = kind
@@ -118,7 +118,7 @@ class PPOTrainer(Trainer):
         """Start from another policy's actor (stage 3 from a distilled student)."""
         init = load_policy(path)
         check_obs_layout(init.obs_layout, self.obs_layout, init.path, "this environment")
-        _refuse_other_actions(init.trained_env_config, self.env.config, init.path)
+        refuse_other_actions(init.trained_env_config, self.env.config, init.path)
         self.actor.load_state_dict(init.actor.state_dict())
         if "critic" in init.data:
             self.critic.load_state_dict(init.data["critic"])
