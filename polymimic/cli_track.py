@@ -244,7 +244,10 @@ def add_commands(sub) -> None:
         help="import motion files and run a unified policy on them: tracked / lost / not "
         "trackable, a video, and optionally a fine-tune on them (--adapt)",
     )
-    t.add_argument("files", nargs="+", help="motion files or folders (.bvh, AMASS .npz, .pkl)")
+    t.add_argument(
+        "files", nargs="+",
+        help="motion files or folders (.bvh, AMASS .npz, .pkl, or clip .npz from motions import)",
+    )  # fmt: skip
     t.add_argument(
         "--checkpoint",
         type=checkpoint_arg,

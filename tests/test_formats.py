@@ -35,7 +35,7 @@ from polymimic.motion.amass import (
     import_amass,
     qpos_to_smpl,
 )
-from polymimic.motion.clip import load_clip
+from polymimic.motion.clip import load_clip, save_clip
 from polymimic.motion.importer import import_clips, import_file
 from polymimic.motion.pickles import load_pickle
 from polymimic.motion.quality import check_paths
@@ -461,3 +461,17 @@ def test_import_name_clash_out_file_licence_and_fps_in(tmp_path, capsys, walk):
     assert rows["walk"]["frames"] == walk.num_frames
     assert main(["motions", "list"]) == 0
     assert "CC BY 3.0" in capsys.readouterr().out  # the shipped clips' attribution
+
+
+def test_a_polymimic_clip_file_is_a_source_used_as_it_is(tmp_path, walk):
+    path = save_clip(walk, tmp_path / "walk.npz")
+    clip = import_file(path)
+    assert clip.name == "walk" and clip.fps == walk.fps
+    np.testing.assert_array_equal(clip.qpos, walk.qpos)
+    assert clip.meta["attribution"] == walk.meta["attribution"]
+    assert import_file(path, name="again").name == "again"
+    for options in ({"fps": 60.0}, {"start_s": 1.0}, {"fps_in": 30.0}):
+        with pytest.raises(UserError, match="polymimic clip file"):
+            import_file(path, **options)
+    # an AMASS npz is still read as a source, not as a clip file
+    assert import_file(export_amass(walk, tmp_path / "walk_poses.npz")).meta["source_fps"] == 30.0

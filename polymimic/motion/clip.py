@@ -146,6 +146,12 @@ def save_clip(clip: Clip, path: str | Path) -> Path:
     return path
 
 
+def is_clip_file(path: str | Path) -> bool:
+    """Whether an npz file is a polymimic clip file (holds ``meta_json``), not a source."""
+    with NpzArchive(path, ClipError, "clip file") as z:
+        return "meta_json" in z
+
+
 def load_clip(path: str | Path) -> Clip:
     path = Path(path)
     with NpzArchive(path, ClipError, "clip file", "not a polymimic clip file") as z:

@@ -1,9 +1,10 @@
 """Import any supported motion file into the one clip format.
 
-Sources: BVH (ACCAD skeleton, retargeted), AMASS-style npz (SMPL-H / SMPL-X) and SMPL motion
+Sources: BVH (ACCAD skeleton, retargeted), AMASS-style npz (SMPL-H / SMPL-X), SMPL motion
 pickles (PHC / SMPLSim, MoSh++: :mod:`polymimic.motion.smpl_pkl`, loaded without running any
-of their code). Every clip records where it came from and under which licence: the source's
-own ``licence`` / ``attribution`` keys, or ``--licence``, else "unknown".
+of their code) and polymimic's own clip files (an earlier import, used as it is). Every clip
+records where it came from and under which licence: the source's own ``licence`` /
+``attribution`` keys, or ``--licence``, else "unknown".
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ from polymimic.dataset import ClipSpec, clips_dir, load_spec
 from polymimic.errors import UserError
 from polymimic.motion.amass import clip_from_smpl, read_amass
 from polymimic.motion.bvh import import_bvh
-from polymimic.motion.clip import Clip, save_clip
+from polymimic.motion.clip import Clip, is_clip_file, load_clip, save_clip
 from polymimic.motion.smpl_pkl import read_pkl
 from polymimic.motion.upaxis import UP_CHOICES
 from polymimic.utils import check_output_dir
@@ -61,6 +62,8 @@ def import_clips(
             raise UserError(f"{path}: a BVH file states its frame time; --fps-in is for "
                             "sources without a rate")  # fmt: skip
         clips = [import_bvh(path, name=name or path.stem, fps=fps, start_s=start_s, end_s=end_s)]
+    elif suffix == ".npz" and is_clip_file(path):
+        clips = [_clip_as_it_is(path, name, fps, start_s, end_s, fps_in)]
     elif suffix in (".npz", ".pkl"):
         motions = [(path.stem, read_amass(path, fps_in))] if suffix == ".npz" else None
         motions = motions or read_pkl(path, fps_in)
@@ -74,6 +77,21 @@ def import_clips(
             f"{path}: unsupported motion file type '{suffix}' (expected {', '.join(SUFFIXES)})"
         )
     return clips
+
+
+def _clip_as_it_is(path: Path, name, fps, start_s, end_s, fps_in) -> Clip:
+    """A polymimic clip file (``motions import`` wrote it): loaded, renamed if ``name`` is
+    given; resampling or cropping it is refused, as its source is where that belongs."""
+    clip = load_clip(path)
+    if fps_in is not None or start_s is not None or end_s is not None:
+        raise UserError(f"{path}: a polymimic clip file is used as it is; crop or give rates "
+                        "when importing its source")  # fmt: skip
+    if abs(clip.fps - fps) > 1e-6:
+        raise UserError(f"{path}: a polymimic clip file at {clip.fps:g} fps, asked for {fps:g} "
+                        "fps; re-import its source at that rate")  # fmt: skip
+    if name:
+        clip.name = name
+    return clip
 
 
 def set_licence(clip: Clip, licence: str | None) -> Clip:
