@@ -238,3 +238,38 @@ def test_clip_groups_expand_in_configs_and_on_the_command_line(tmp_path, monkeyp
             clip_groups()
     (data / "dataset.toml").unlink()
     assert expand_clips(["all"]) == ("all",)  # no spec, no groups
+
+
+def test_the_unshipped_female1_takes_are_the_other_50_under_names_of_their_own(
+    tmp_path, monkeypatch
+):
+    """data/accad_female1_more (outside the package): the 50 Female1 takes the package does not
+    ship, each with a name no shipped clip has and its provenance row; the spec imports (its
+    clips are not committed: `POLYMIMIC_DATA=data/accad_female1_more polymimic motions import`
+    writes them in about a minute)."""
+    more = REPO / "data" / "accad_female1_more"
+    specs, attribution = load_spec(more / "dataset.toml")
+    shipped, shipped_attribution = load_spec(SHIPPED_DATA / "dataset.toml")
+    assert len(specs) == 50 and attribution == shipped_attribution
+    assert not {s.name for s in specs} & {s.name for s in shipped}
+    assert not {s.source.name for s in specs} & {s.source.name for s in shipped}
+    assert clip_groups(more / "dataset.toml")["accad_more50"] == tuple(s.name for s in specs)
+    sources = (more / "SOURCES.md").read_text()
+    for spec in specs:
+        assert spec.family and spec.source.parent == more / "raw", spec.name
+        digest = hashlib.sha256(spec.source.read_bytes()).hexdigest()
+        assert f"| `{spec.source.name}` | `{spec.name}` |" in sources and digest[:16] in sources
+    short = next(s for s in specs if s.name == "run_with_box")  # 52 frames
+    data = tmp_path / "more"
+    (data / "raw").mkdir(parents=True)
+    shutil.copy(short.source, data / "raw")
+    entry = (more / "dataset.toml").read_text().split(f'name = "{short.name}"')[1]
+    entry = entry.split("[[clip]]")[0].split("[groups]")[0]
+    (data / "dataset.toml").write_text(
+        f'attribution = "{attribution}"\n[[clip]]\nname = "{short.name}"{entry}'
+    )
+    monkeypatch.setenv("POLYMIMIC_DATA", str(data))
+    assert main(["motions", "import"]) == 0
+    clip = load_clip(data / "clips" / f"{short.name}.npz")
+    assert clip.meta["source_sha256"] == hashlib.sha256(short.source.read_bytes()).hexdigest()
+    assert clip.meta["attribution"] == attribution and clip.num_frames == 52
