@@ -263,10 +263,9 @@ def test_the_unshipped_female1_takes_are_the_other_50_under_names_of_their_own(
     data = tmp_path / "more"
     (data / "raw").mkdir(parents=True)
     shutil.copy(short.source, data / "raw")
-    entry = (more / "dataset.toml").read_text().split(f'name = "{short.name}"')[1]
-    entry = entry.split("[[clip]]")[0].split("[groups]")[0]
     (data / "dataset.toml").write_text(
-        f'attribution = "{attribution}"\n[[clip]]\nname = "{short.name}"{entry}'
+        f'attribution = "{attribution}"\n[[clip]]\nname = "{short.name}"\n'
+        f'source = "raw/{short.source.name}"\nfamily = "{short.family}"\n'
     )
     monkeypatch.setenv("POLYMIMIC_DATA", str(data))
     assert main(["motions", "import"]) == 0

@@ -147,8 +147,9 @@ def save_clip(clip: Clip, path: str | Path) -> Path:
 
 
 def is_clip_file(path: str | Path) -> bool:
-    """Whether an npz file is a polymimic clip file (holds ``meta_json``), not a source."""
-    with NpzArchive(path, ClipError, "clip file") as z:
+    """Whether an npz file is a polymimic clip file (holds ``meta_json``), not a source; an
+    unreadable file fails as a source npz would (the archive's default error)."""
+    with NpzArchive(path) as z:
         return "meta_json" in z
 
 
