@@ -55,7 +55,7 @@ def _clip_row(path: Path, row: dict) -> dict:
 
 
 def _cmd_motions_list(args) -> None:
-    from polymimic.dataset import clips_dir, load_spec
+    from polymimic.dataset import clip_file, load_spec
     from polymimic.motion.importer import expand_sources
 
     rows = []
@@ -68,7 +68,7 @@ def _cmd_motions_list(args) -> None:
             if spec.start_s is not None or spec.end_s is not None:
                 row["crop_s"] = [spec.start_s, spec.end_s]
             row.update((k, v) for k in ("family", "retarget_note") if (v := getattr(spec, k)))
-            rows.append(_clip_row(clips_dir() / f"{spec.name}.npz", row))
+            rows.append(_clip_row(clip_file(spec), row))
     if args.json:
         print(json.dumps(rows, indent=2))
         return
@@ -85,6 +85,22 @@ def _cmd_motions_list(args) -> None:
     for r in rows:
         if "retarget_note" in r:
             print(f"{r['name']}: misses a retarget goal, still usable: {r['retarget_note']}")
+
+
+def _report_included_clips() -> None:
+    """One line per included spec folder: its clips are read from there, not imported here."""
+    from polymimic.dataset import clip_file, load_spec
+
+    folders: dict = {}
+    for spec in load_spec()[0]:
+        if spec.included:
+            folders.setdefault(spec.home, []).append(clip_file(spec).is_file())
+    for home, present in folders.items():
+        line = f"{len(present)} clips of an included spec are read from {home}"
+        if missing := len(present) - sum(present):
+            line += f" ({missing} not imported there: POLYMIMIC_DATA={home.parent} polymimic "
+            line += "motions import)"
+        print(line)
 
 
 def _cmd_motions_import(args) -> None:
@@ -106,6 +122,8 @@ def _cmd_motions_import(args) -> None:
         )  # fmt: skip
     for path in result.written:
         print(f"wrote {path}")
+    if not args.sources:
+        _report_included_clips()
     for _, reason in result.failed:
         print(f"polymimic: failed: {reason}", file=sys.stderr)
     if result.failed:

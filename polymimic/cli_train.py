@@ -367,7 +367,8 @@ def add_commands(sub) -> None:
     pl.add_argument(
         "--preset",
         default="robust",
-        help="robust (default) | cpu | paper | smoke | accad31 | accad31_leave_out",
+        help="robust (default) | cpu | paper | smoke | accad31 | accad31_leave_out | accad81 | "
+        "accad81_leave_out (these two with POLYMIMIC_DATA=data/accad_female1_all)",
     )
     pl.add_argument("--seeds", type=int, default=1)
     pl.add_argument(

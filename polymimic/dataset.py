@@ -58,6 +58,15 @@ class ClipSpec:
     end_s: float | None = None
     family: str = ""  # the kind of motion (walk, turn, run, ...), for splits and tables
     retarget_note: str = ""  # why the clip misses a retarget goal (it is still usable)
+    # the clips/ folder of the spec that names it: an included spec's clips stay in its folder
+    home: Path | None = None
+    included: bool = False  # named by an included spec, not by the data folder's own
+
+
+def clip_file(spec: ClipSpec) -> Path:
+    """Where a spec clip's file is: its own spec's clips/ folder (the data folder's, unless an
+    included spec names it)."""
+    return (spec.home or clips_dir()) / f"{spec.name}.npz"
 
 
 def _read_spec(path: Path) -> dict:
@@ -69,28 +78,74 @@ def _read_spec(path: Path) -> dict:
         raise UserError(f"{path}: not valid TOML ({e})") from None
 
 
-def load_spec(path: Path | None = None) -> tuple[list[ClipSpec], str]:
-    """The clip list and the attribution text of a dataset spec file."""
-    path = Path(path) if path else spec_path()
+SHIPPED_SPEC_NAME = "polymimic"  # what `include` names the shipped spec by, wherever installed
+
+
+def _included_path(entry, path: Path) -> Path:
+    if not isinstance(entry, str):
+        raise UserError(f"{path}: 'include' must be a list of spec paths, got {entry!r}")
+    if entry == SHIPPED_SPEC_NAME:
+        return SHIPPED_DATA / "dataset.toml"
+    return (path.parent / entry).resolve()
+
+
+def _spec_tables(path: Path, seen: tuple[Path, ...] = ()) -> tuple[list[dict], dict, list[str]]:
+    """A spec's clip entries (``source`` made absolute), groups and attributions, those of the
+    specs it ``include``s first (``"polymimic"``: the shipped one; else a path relative to it),
+    so a data folder of your own can extend the shipped dataset without copying it."""
+    home = path.parent / "clips"  # as given: messages name the folder the way the user did
+    path = path.resolve()
+    if path in seen:
+        raise UserError(f"{path}: the spec includes itself (through {seen[-1]})")
     raw = _read_spec(path)
-    specs = []
+    includes = raw.get("include", [])
+    if not isinstance(includes, list):
+        raise UserError(f"{path}: 'include' must be a list of spec paths, got {includes!r}")
+    entries: list[dict] = []
+    groups: dict = {}
+    attributions: list[str] = []
+    for inc in includes:
+        e, g, a = _spec_tables(_included_path(inc, path), (*seen, path))
+        entries += e
+        groups |= g
+        attributions += [t for t in a if t not in attributions]
+    entries = [{**e, "included": True} for e in entries]
     for i, entry in enumerate(raw.get("clip", [])):
         if "name" not in entry or "source" not in entry:
             raise UserError(f"{path}: clip entry {i} needs 'name' and 'source'")
-        specs.append(
-            ClipSpec(
-                name=entry["name"],
-                source=(path.parent / entry["source"]).resolve(),
-                start_s=entry.get("start_s"),
-                end_s=entry.get("end_s"),
-                family=str(entry.get("family", "")),
-                retarget_note=str(entry.get("retarget_note", "")),
-            )
+        entries.append({**entry, "source": (path.parent / entry["source"]).resolve(), "home": home})
+    own_groups = raw.get("groups", {})
+    clash = sorted(set(own_groups) & set(groups))
+    if clash:
+        raise UserError(f"{path}: group(s) {clash} are already defined by an included spec")
+    groups |= own_groups
+    if raw.get("attribution") and raw["attribution"] not in attributions:
+        attributions.append(raw["attribution"])
+    return entries, groups, attributions
+
+
+def load_spec(path: Path | None = None) -> tuple[list[ClipSpec], str]:
+    """The clip list and the attribution text of a dataset spec file (with its includes)."""
+    path = Path(path) if path else spec_path()
+    entries, _, attributions = _spec_tables(path)
+    specs = [
+        ClipSpec(
+            name=entry["name"],
+            source=entry["source"],
+            start_s=entry.get("start_s"),
+            end_s=entry.get("end_s"),
+            family=str(entry.get("family", "")),
+            retarget_note=str(entry.get("retarget_note", "")),
+            home=entry["home"],
+            included=entry.get("included", False),
         )
+        for entry in entries
+    ]
     names = [s.name for s in specs]
     if len(set(names)) != len(names):
-        raise UserError(f"{path}: clip names are not unique")
-    return specs, raw.get("attribution", "")
+        twice = sorted({n for n in names if names.count(n) > 1})
+        raise UserError(f"{path}: clip names are not unique (with its includes): {twice}")
+    return specs, "\n".join(attributions)
 
 
 def clip_names() -> list[str]:
@@ -98,13 +153,12 @@ def clip_names() -> list[str]:
 
 
 def clip_groups(path: Path | None = None) -> dict[str, tuple[str, ...]]:
-    """The spec's ``[groups]``, each resolved to its clip names: a group is a list of clip
-    names, or ``{of = "GROUP", without = "GROUP"}`` (the first group's clips less the
-    second's, in order)."""
+    """The spec's ``[groups]`` (with its includes'), each resolved to its clip names: a group
+    is a list of clip and group names (a group stands for its clips), or ``{of = "GROUP",
+    without = "GROUP"}`` (the first group's clips less the second's, in order)."""
     path = Path(path) if path else spec_path()
-    raw = _read_spec(path)
-    clips = {entry.get("name") for entry in raw.get("clip", [])}
-    table = raw.get("groups", {})
+    entries, table, _ = _spec_tables(path)
+    clips = {entry.get("name") for entry in entries}
     resolved: dict[str, tuple[str, ...]] = {}
 
     def resolve(name: str, seen: tuple[str, ...]) -> tuple[str, ...]:
@@ -122,11 +176,13 @@ def clip_groups(path: Path | None = None) -> dict[str, tuple[str, ...]]:
             members = tuple(c for c in resolve(group["of"], (*seen, name)) if c not in left)
         else:
             if not isinstance(group, list) or not all(isinstance(c, str) for c in group):
-                raise UserError(f"{path}: group '{name}' must be a list of clip names")
-            unknown = [c for c in group if c not in clips]
+                raise UserError(f"{path}: group '{name}' must be a list of clip or group names")
+            unknown = [c for c in group if c not in clips and c not in table]
             if unknown:
                 raise UserError(f"{path}: group '{name}' names unknown clip(s) {unknown}")
-            members = tuple(dict.fromkeys(group))
+            inner = (*seen, name)
+            expanded = (m for c in group for m in (resolve(c, inner) if c in table else (c,)))
+            members = tuple(dict.fromkeys(expanded))
         resolved[name] = members
         return members
 
@@ -152,20 +208,25 @@ def resolve_clip(name_or_path: str) -> Path:
         if not p.exists():
             raise UserError(f"{p}: no such clip file")
         return p
-    names = clip_names()
-    if name_or_path not in names:
+    specs = {s.name: s for s in load_spec()[0]}
+    names = list(specs)
+    if name_or_path not in specs:
         if name_or_path in clip_groups():
             raise UserError(f"'{name_or_path}' is a group of clips; name one clip here")
         raise UserError(
             f"clip '{name_or_path}' is not in the dataset spec {spec_path()} "
             f"(known: {', '.join(names)})"
         )
-    path = clips_dir() / f"{name_or_path}.npz"
+    spec = specs[name_or_path]
+    path = clip_file(spec)
     if not path.exists():
-        raise UserError(
-            f"{path}: clip '{name_or_path}' is not imported yet; run "
-            f"`polymimic motions import --out {path.parent}`"
+        folder = spec.home.parent if spec.home else data_dir()
+        how = (
+            f"POLYMIMIC_DATA={folder} polymimic motions import"
+            if spec.included
+            else f"polymimic motions import --out {path.parent}"
         )
+        raise UserError(f"{path}: clip '{name_or_path}' is not imported yet; run `{how}`")
     return path
 
 

@@ -272,3 +272,79 @@ def test_the_unshipped_female1_takes_are_the_other_50_under_names_of_their_own(
     clip = load_clip(data / "clips" / f"{short.name}.npz")
     assert clip.meta["source_sha256"] == hashlib.sha256(short.source.read_bytes()).hexdigest()
     assert clip.meta["attribution"] == attribution and clip.num_frames == 52
+
+
+def test_a_spec_includes_others_and_reads_their_clips_from_their_folders(
+    tmp_path, monkeypatch, capsys
+):
+    """`include`: a data folder of your own extends the shipped dataset (by the name
+    "polymimic") or another folder's spec without copying them: their clips, groups and
+    attribution come first, each clip file stays in its own spec's clips/ (one name, one file),
+    groups may name groups, and `motions import` imports only the folder's own clips."""
+    other = tmp_path / "other"
+    (other / "clips").mkdir(parents=True)
+    (other / "dataset.toml").write_text(
+        'attribution = "theirs"\n[[clip]]\nname = "b"\nsource = "raw/b.bvh"\nfamily = "walk"\n'
+        '[groups]\nbs = ["b"]\n'
+    )
+    (other / "clips" / "b.npz").write_bytes(b"")  # present is enough for resolve_clip
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    head = 'include = ["polymimic", "../other/dataset.toml"]\nattribution = "mine"\n'
+    own = '[[clip]]\nname = "a"\nsource = "raw/a.bvh"\n'
+    groups = '[groups]\nboth = ["bs", "a", "walk"]\nmost = {of = "both", without = "bs"}\n'
+    (mine / "dataset.toml").write_text(head + own + groups)
+    monkeypatch.setenv("POLYMIMIC_DATA", str(mine))
+
+    specs, attribution = load_spec()
+    shipped, shipped_attribution = load_spec(SHIPPED_DATA / "dataset.toml")
+    assert [s.name for s in specs] == [s.name for s in shipped] + ["b", "a"]
+    assert attribution.split("\n") == [shipped_attribution, "theirs", "mine"]
+    assert [s.included for s in specs[-2:]] == [True, False]
+    assert specs[-2].source == (other / "raw" / "b.bvh").resolve()
+    groups_now = clip_groups()
+    assert groups_now["accad31"] == clip_groups(SHIPPED_DATA / "dataset.toml")["accad31"]
+    assert groups_now["both"] == ("b", "a", "walk") and groups_now["most"] == ("a", "walk")
+    assert resolve_clip("walk") == SHIPPED_DATA / "clips" / "walk.npz"  # the shipped file
+    assert resolve_clip("b") == (other / "clips" / "b.npz").resolve()
+    with pytest.raises(UserError, match="clip 'a' is not imported yet"):
+        resolve_clip("a")
+    (other / "clips" / "b.npz").unlink()
+    with pytest.raises(UserError, match=f"POLYMIMIC_DATA={other.resolve()} polymimic motions"):
+        resolve_clip("b")
+    (mine / "raw").mkdir()  # a short take (52 frames) as the own clip's source
+    shutil.copy(REPO / "data/accad_female1_more/raw/Female1_C22_RunWithBox.bvh", mine / "raw/a.bvh")
+    assert main(["motions", "import"]) == 0
+    assert sorted(p.name for p in (mine / "clips").iterdir()) == ["a.npz"]  # only the own one
+    assert resolve_clip("a") == mine / "clips" / "a.npz"
+    out = capsys.readouterr().out
+    assert f"{len(shipped)} clips of an included spec are read from {SHIPPED_DATA / 'clips'}" in out
+    assert f"1 clips of an included spec are read from {(other / 'clips').resolve()} (1 not" in out
+
+    for bad, message in (
+        ('include = ["dataset.toml"]\n', "includes itself"),
+        ('include = ["../nowhere/dataset.toml"]\n', "dataset spec not found"),
+        ('include = "polymimic"\n', "must be a list"),
+        ('include = ["polymimic"]\n' + own.replace('"a"', '"walk"', 1), "not unique.*walk"),
+        ('include = ["polymimic"]\n[groups]\naccad31 = ["walk"]\n', "already defined"),
+    ):
+        (mine / "dataset.toml").write_text(bad)
+        with pytest.raises(UserError, match=message):
+            load_spec() if "groups" not in bad else clip_groups()
+
+
+def test_the_81_take_data_folder_is_the_shipped_and_the_other_50_takes(monkeypatch):
+    """data/accad_female1_all: the 31 shipped takes and the 50 others by inclusion; its leave-out
+    split holds out accad31's eight takes and the second take of one of them."""
+    monkeypatch.setenv("POLYMIMIC_DATA", str(REPO / "data" / "accad_female1_all"))
+    groups = clip_groups()
+    assert len(groups["accad81"]) == 81 == len(set(groups["accad81"])) == len(load_spec()[0])
+    assert groups["accad81"][:31] == groups["accad31"]
+    held_out = set(groups["accad31_held_out"])
+    train = set(groups["accad81_train"])
+    assert not train & (held_out | {"walk_to_stand_take2"})
+    assert train | held_out | {"walk_to_stand_take2"} == set(groups["accad81"])
+    assert resolve_clip("walk") == SHIPPED_DATA / "clips" / "walk.npz"
+    leave_out = PIPELINE_PRESETS["accad81_leave_out"]
+    assert expand_clips(leave_out.held_out) == groups["accad31_held_out"]
+    assert expand_clips(leave_out.clips) == groups["accad81_train"]

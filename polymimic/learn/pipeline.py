@@ -242,6 +242,31 @@ PIPELINE_PRESETS["accad31"] = merge(PIPELINE_PRESETS["robust"], _ACCAD31)
 PIPELINE_PRESETS["accad31_leave_out"] = merge(
     PIPELINE_PRESETS["accad31"], {"clips": ("accad31_train",), "held_out": ("accad31_held_out",)}
 )
+# issue 14, wider: all 81 Female1 takes (data/accad_female1_all: the shipped 31 and the other 50;
+# run with POLYMIMIC_DATA=data/accad_female1_all). The 31 experts are accad31's
+# (--experts-dir results/accad31/experts); each missing one is warm-started from the released
+# accad31 policy, which tracks more of the new takes than the Table 1 policy (6 of 50 against 4
+# of 24 of them: results/accad31/unseen_takes.md), so it has that policy's network and its
+# action reach, and it trains until it tracks 32 of 32 perturbed trials (not 16: an accad31
+# expert that stopped at 16 of 16 passed 25 of 32 unseen ones, experts_unseen_trial_seeds.md)
+# or 2 M samples. The distillation's budget grows with the clips: 15 M samples.
+_ACCAD81 = {
+    "clips": ("accad81",),
+    "expert_init": "accad31",
+    "expert": {
+        "max_minutes": 0.0,
+        "max_samples": 2_000_000,
+        "eval_trials": 32,
+        "policy": _PAPER_NETWORK,
+        "env": _STUDENT_ENV,
+    },
+    "distill": {"max_iterations": 1831},  # 15.0 M samples
+    "finetune": {"max_samples": 2_000_000},
+}
+PIPELINE_PRESETS["accad81"] = merge(PIPELINE_PRESETS["accad31"], _ACCAD81)
+PIPELINE_PRESETS["accad81_leave_out"] = merge(
+    PIPELINE_PRESETS["accad81"], {"clips": ("accad81_train",), "held_out": ("accad31_held_out",)}
+)
 
 
 def variant_slug(ratio: float) -> str:

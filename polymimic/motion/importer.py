@@ -223,9 +223,10 @@ def import_shipped(
     out_dir: Path | None = None, keep_going: bool = False, progress: bool = False
 ) -> ImportResult:
     """Import every clip named in the dataset spec into the data folder's clips/ (or out_dir);
-    ``keep_going`` and ``progress`` as for :func:`import_paths`."""
+    ``keep_going`` and ``progress`` as for :func:`import_paths`. The clips of an included spec
+    are its folder's, not imported again here (so that the same name means the same file)."""
     specs, attribution = load_spec()
     out_dir = check_output_dir(Path(out_dir) if out_dir else clips_dir())
-    jobs = [(s.source, partial(_read_attributed, s, attribution)) for s in specs]
+    jobs = [(s.source, partial(_read_attributed, s, attribution)) for s in specs if not s.included]
     clips, failed = _read_each(jobs, keep_going, progress)
     return ImportResult(_write_all(clips, out_dir), failed)

@@ -44,7 +44,7 @@ import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
 
 from polymimic import humanoid
-from polymimic.dataset import clips_dir, load_spec
+from polymimic.dataset import clip_file, load_spec
 from polymimic.errors import UserError
 from polymimic.motion.bvh import load_bvh_motion
 from polymimic.motion.clip import Clip, forward_kinematics, load_clip
@@ -205,7 +205,7 @@ def source_for(spec_source: Path, fps: float, start_s=None, end_s=None):
 
 def _check_spec(spec, model) -> dict:
     """The row of one dataset clip: its clip file against its spec's source."""
-    path = clips_dir() / f"{spec.name}.npz"
+    path = clip_file(spec)
     try:
         clip = load_clip(path)
         scaled = None

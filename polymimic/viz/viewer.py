@@ -117,9 +117,9 @@ def default_clips(policy=None) -> list:
     """The checkpoint's clips, else every clip of the dataset spec that has been imported."""
     if policy is not None:
         return policy.clips
-    from polymimic.dataset import clips_dir, load_spec
+    from polymimic.dataset import clip_file, clips_dir, load_spec
 
-    names = [s.name for s in load_spec()[0] if (clips_dir() / f"{s.name}.npz").is_file()]
+    names = [s.name for s in load_spec()[0] if clip_file(s).is_file()]
     if not names:
         raise UserError(
             f"no imported clips in {clips_dir()}: run `polymimic motions import` or pass --clip"
