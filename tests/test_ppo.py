@@ -2,7 +2,14 @@ import math
 
 import torch
 
-from polymimic.learn.ppo import PPO, PPOConfig, RolloutBuffer, compute_gae, gaussian_kl
+from polymimic.learn.ppo import (
+    PPO,
+    PPOConfig,
+    RolloutBuffer,
+    compute_gae,
+    gaussian_kl,
+    native_bf16,
+)
 from polymimic.policy.networks import (
     Actor,
     Critic,
@@ -84,7 +91,9 @@ def test_actor_has_fixed_std_and_small_initial_output():
     assert "log_std" not in dict(actor.named_parameters())  # not learned
 
 
-def _train_bandit(anchor_kl_coef: float = 0.0, unanchored_b: bool = False) -> tuple[float, float]:
+def _train_bandit(
+    anchor_kl_coef: float = 0.0, unanchored_b: bool = False, bf16: bool | None = False
+) -> tuple[float, float]:
     """PPO on reward -(a - 0.5)^2 from a mean near 0, in two contexts A and B (half the envs
     each; ``unanchored_b``: the KL anchor's weight is 0 on B's samples); the final mean action
     in each."""
@@ -92,7 +101,7 @@ def _train_bandit(anchor_kl_coef: float = 0.0, unanchored_b: bool = False) -> tu
     actor = Actor(2, 1, hidden=(16,), action_std=0.3)
     critic = Critic(2, hidden=(16,))
     cfg = PPOConfig(horizon=8, epochs=4, minibatches=2, actor_lr=1e-2, critic_lr=1e-2, gamma=0.0,
-                    anchor_kl_coef=anchor_kl_coef)  # fmt: skip
+                    anchor_kl_coef=anchor_kl_coef, bf16=bf16)  # fmt: skip
     ppo = PPO(actor, critic, cfg)
     obs = torch.zeros(64, 2)
     obs[:32, 0] = obs[32:, 1] = 1.0  # A: envs 0-31, B: envs 32-63
@@ -125,6 +134,18 @@ def _train_bandit(anchor_kl_coef: float = 0.0, unanchored_b: bool = False) -> tu
 def test_ppo_update_improves_a_bandit():
     for final in _train_bandit():
         assert math.isclose(final, 0.5, abs_tol=0.15), final
+
+
+def test_bf16_update_improves_the_bandit_too_and_none_means_where_the_cpu_has_it():
+    """bf16 autocast (slow but exact enough where the CPU emulates it: a tiny network) learns
+    the same optimum; ``bf16=None`` resolves to bf16 exactly on CPUs with bf16 instructions."""
+    for final in _train_bandit(bf16=True):
+        assert math.isclose(final, 0.5, abs_tol=0.15), final
+    caps = torch.cpu.get_capabilities()
+    native = bool(caps.get("avx512_bf16") or caps.get("amx_bf16"))
+    ppo = PPO(Actor(2, 1, hidden=(4,)), Critic(2, hidden=(4,)), PPOConfig(bf16=None))
+    assert ppo.bf16 is native
+    assert not native_bf16(torch.device("meta"))  # another device: fp32 unless asked
 
 
 def test_anchor_kl_holds_the_policy_near_where_it_started():

@@ -249,7 +249,9 @@ PIPELINE_PRESETS["accad31_leave_out"] = merge(
 # of 24 of them: results/accad31/unseen_takes.md), so it has that policy's network and its
 # action reach, and it trains until it tracks 32 of 32 perturbed trials (not 16: an accad31
 # expert that stopped at 16 of 16 passed 25 of 32 unseen ones, experts_unseen_trial_seeds.md)
-# or 2 M samples. The distillation's budget grows with the clips: 15 M samples.
+# or 2 M samples; its update in bf16 where the CPU has bf16 instructions (1.4-1.7x the samples
+# per second there at 7-31 % more samples to the walk expert's goal: results/bf16_update_ab.md;
+# fp32 elsewhere). The distillation's budget grows with the clips: 15 M samples.
 _ACCAD81 = {
     "clips": ("accad81",),
     "expert_init": "accad31",
@@ -259,6 +261,7 @@ _ACCAD81 = {
         "eval_trials": 32,
         "policy": _PAPER_NETWORK,
         "env": _STUDENT_ENV,
+        "ppo": {"bf16": None},
     },
     "distill": {"max_iterations": 1831},  # 15.0 M samples
     "finetune": {"max_samples": 2_000_000},

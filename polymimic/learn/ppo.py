@@ -36,7 +36,12 @@ class PPOConfig(Config):
     bounds_coef: float = param(10.0, "quadratic penalty on |mean| > 1 (absolute mode)", ge=0)
     desired_kl: float | None = param(None, "adaptive actor lr (rsl-rl style) when set", gt=0)
     normalize_values: bool = param(True, "value targets normalised by running statistics")
-    bf16: bool = param(False, "bf16 autocast for the update (AMX on recent x86 CPUs)")
+    # a CPU with bf16 dot products (AVX512-BF16, AMX) runs the update 2-3x faster in bf16, one
+    # without them 5x slower (emulated); walk from scratch needed 7-31 % more samples in bf16
+    # (results/bf16_update_ab.md), so it is not the default
+    bf16: bool | None = param(
+        False, "bf16 autocast for the update; none: where the CPU computes bf16 natively"
+    )
     # a fine-tune from a distilled student starts with a random critic whose advantages would
     # otherwise undo the student
     critic_warmup_iterations: int = param(0, "updates in which only the critic learns", ge=0)
@@ -46,6 +51,15 @@ class PPOConfig(Config):
     anchor_kl_coef: float = param(
         0.0, "weight of KL(initial actor || actor) on the rollout's states", ge=0
     )
+
+
+def native_bf16(device: torch.device) -> bool:
+    """Whether ``device`` is a CPU with bf16 dot-product instructions (AVX512-BF16 or AMX), where
+    the bf16 update is the faster one; ``ppo.bf16=none`` picks bf16 there and fp32 elsewhere."""
+    if device.type != "cpu":
+        return False
+    caps = torch.cpu.get_capabilities()
+    return bool(caps.get("avx512_bf16") or caps.get("amx_bf16"))
 
 
 def all_finite(tensors) -> bool:
@@ -138,6 +152,7 @@ class PPO:
         self.actor, self.critic, self.cfg = actor, critic, cfg
         # the learner's device: the actor's (cpu, or the simulator's cuda:K)
         self.device = next(actor.parameters()).device
+        self.bf16 = native_bf16(self.device) if cfg.bf16 is None else cfg.bf16
         # fused: one kernel per step for all tensors, 5x cheaper on the CPU than the default
         # per-tensor loop (the same Adam; last-bit rounding differs)
         fused = self.device.type in ("cpu", "cuda")
@@ -201,7 +216,7 @@ class PPO:
                 idx = perm[i : i + mb]
                 x_actor = actor_in.index_select(0, idx)
                 x_critic = x_actor if critic_in is None else critic_in.index_select(0, idx)
-                with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=cfg.bf16):
+                with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.bf16):
                     mean, std = self.actor.act_normalized(x_actor)
                     v = self.critic.value_normalized(x_critic)
                 mean, v = mean.float(), v.float()
@@ -261,7 +276,7 @@ class PPO:
         statistics stay fixed during it); the critic's is None when its normaliser maps inputs
         exactly as the actor's does (the usual case: both see the same rollouts). With bf16 they
         are stored in bf16, the cast autocast would otherwise repeat at every minibatch."""
-        dtype = torch.bfloat16 if self.cfg.bf16 else obs.dtype
+        dtype = torch.bfloat16 if self.bf16 else obs.dtype
         actor_in = self.actor.normalizer(obs).to(dtype)
         if self.critic.normalizer.same_map(self.actor.normalizer):
             return actor_in, None

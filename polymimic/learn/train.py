@@ -247,4 +247,7 @@ class PPOTrainer(Trainer):
         return {"eval_new_success": round(new, 6), "eval_replay_success": round(replay, 6)}
 
     def summary_extras(self) -> dict:
-        return {} if self.replay_reference is None else {"replay_reference": self.replay_reference}
+        extras = {"update_precision": "bf16" if self.ppo.bf16 else "fp32"}  # ppo.bf16=none decides
+        if self.replay_reference is not None:
+            extras["replay_reference"] = self.replay_reference
+        return extras
