@@ -89,14 +89,21 @@ def _included_path(entry, path: Path) -> Path:
     return (path.parent / entry).resolve()
 
 
-def _spec_tables(path: Path, seen: tuple[Path, ...] = ()) -> tuple[list[dict], dict, list[str]]:
+def _spec_tables(
+    path: Path, seen: tuple[Path, ...] = (), done: set | None = None
+) -> tuple[list[dict], dict, list[str]]:
     """A spec's clip entries (``source`` made absolute), groups and attributions, those of the
     specs it ``include``s first (``"polymimic"``: the shipped one; else a path relative to it),
-    so a data folder of your own can extend the shipped dataset without copying it."""
+    so a data folder of your own can extend the shipped dataset without copying it. A spec
+    included twice (two includes that both include the shipped one) counts once."""
     home = path.parent / "clips"  # as given: messages name the folder the way the user did
     path = path.resolve()
     if path in seen:
         raise UserError(f"{path}: the spec includes itself (through {seen[-1]})")
+    done = set() if done is None else done
+    if path in done:
+        return [], {}, []
+    done.add(path)
     raw = _read_spec(path)
     includes = raw.get("include", [])
     if not isinstance(includes, list):
@@ -105,7 +112,7 @@ def _spec_tables(path: Path, seen: tuple[Path, ...] = ()) -> tuple[list[dict], d
     groups: dict = {}
     attributions: list[str] = []
     for inc in includes:
-        e, g, a = _spec_tables(_included_path(inc, path), (*seen, path))
+        e, g, a = _spec_tables(_included_path(inc, path), (*seen, path), done)
         entries += e
         groups |= g
         attributions += [t for t in a if t not in attributions]

@@ -290,6 +290,10 @@ def test_a_spec_includes_others_and_reads_their_clips_from_their_folders(
     (other / "clips" / "b.npz").write_bytes(b"")  # present is enough for resolve_clip
     mine = tmp_path / "mine"
     mine.mkdir()
+    # the shipped spec twice (directly and through the other one) counts once
+    (other / "dataset.toml").write_text(
+        'include = ["polymimic"]\n' + (other / "dataset.toml").read_text()
+    )
     head = 'include = ["polymimic", "../other/dataset.toml"]\nattribution = "mine"\n'
     own = '[[clip]]\nname = "a"\nsource = "raw/a.bvh"\n'
     groups = '[groups]\nboth = ["bs", "a", "walk"]\nmost = {of = "both", without = "bs"}\n'
