@@ -251,7 +251,9 @@ PIPELINE_PRESETS["accad31_leave_out"] = merge(
 # expert that stopped at 16 of 16 passed 25 of 32 unseen ones, experts_unseen_trial_seeds.md)
 # or 2 M samples; its update in bf16 where the CPU has bf16 instructions (1.4-1.7x the samples
 # per second there at 7-31 % more samples to the walk expert's goal: results/bf16_update_ab.md;
-# fp32 elsewhere). The distillation's budget grows with the clips: 15 M samples.
+# fp32 elsewhere). The distillation's budget grows with the clips: 15 M samples. An evaluation
+# of 81 clips (up to 51 s long) at 16 trials takes about 3 minutes on the 2 cores, so the
+# training-time ones (model selection, trial seed 0) are rarer and at 8 trials.
 _ACCAD81 = {
     "clips": ("accad81",),
     "expert_init": "accad31",
@@ -263,8 +265,8 @@ _ACCAD81 = {
         "env": _STUDENT_ENV,
         "ppo": {"bf16": None},
     },
-    "distill": {"max_iterations": 1831},  # 15.0 M samples
-    "finetune": {"max_samples": 2_000_000},
+    "distill": {"max_iterations": 1831, "eval_every": 100, "eval_trials": 8},  # 15.0 M samples
+    "finetune": {"max_samples": 2_000_000, "eval_every": 40, "eval_trials": 8},
 }
 PIPELINE_PRESETS["accad81"] = merge(PIPELINE_PRESETS["accad31"], _ACCAD81)
 PIPELINE_PRESETS["accad81_leave_out"] = merge(
