@@ -61,6 +61,7 @@ class ClipSpec:
     # the clips/ folder of the spec that names it: an included spec's clips stay in its folder
     home: Path | None = None
     included: bool = False  # named by an included spec, not by the data folder's own
+    attribution: str = ""  # its own spec's (an including spec may credit other data)
 
 
 def clip_file(spec: ClipSpec) -> Path:
@@ -120,7 +121,9 @@ def _spec_tables(
     for i, entry in enumerate(raw.get("clip", [])):
         if "name" not in entry or "source" not in entry:
             raise UserError(f"{path}: clip entry {i} needs 'name' and 'source'")
-        entries.append({**entry, "source": (path.parent / entry["source"]).resolve(), "home": home})
+        source = (path.parent / entry["source"]).resolve()
+        attribution = raw.get("attribution", "")
+        entries.append({**entry, "source": source, "home": home, "attribution": attribution})
     own_groups = raw.get("groups", {})
     clash = sorted(set(own_groups) & set(groups))
     if clash:
@@ -145,6 +148,7 @@ def load_spec(path: Path | None = None) -> tuple[list[ClipSpec], str]:
             retarget_note=str(entry.get("retarget_note", "")),
             home=entry["home"],
             included=entry.get("included", False),
+            attribution=entry["attribution"],
         )
         for entry in entries
     ]

@@ -321,6 +321,7 @@ def test_a_spec_includes_others_and_reads_their_clips_from_their_folders(
     assert main(["motions", "import"]) == 0
     assert sorted(p.name for p in (mine / "clips").iterdir()) == ["a.npz"]  # only the own one
     assert resolve_clip("a") == mine / "clips" / "a.npz"
+    assert load_clip(mine / "clips" / "a.npz").meta["attribution"] == "mine"  # not the others'
     out = capsys.readouterr().out
     assert f"{len(shipped)} clips of an included spec are read from {SHIPPED_DATA / 'clips'}" in out
     assert f"1 clips of an included spec are read from {(other / 'clips').resolve()} (1 not" in out

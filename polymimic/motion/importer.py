@@ -213,9 +213,9 @@ def import_spec(spec: ClipSpec, fps: float = 30.0) -> Clip:
     return clip
 
 
-def _read_attributed(spec: ClipSpec, attribution: str) -> list[Clip]:
+def _read_attributed(spec: ClipSpec) -> list[Clip]:
     clip = import_spec(spec)
-    clip.meta["attribution"] = attribution
+    clip.meta["attribution"] = spec.attribution
     return [clip]
 
 
@@ -225,8 +225,8 @@ def import_shipped(
     """Import every clip named in the dataset spec into the data folder's clips/ (or out_dir);
     ``keep_going`` and ``progress`` as for :func:`import_paths`. The clips of an included spec
     are its folder's, not imported again here (so that the same name means the same file)."""
-    specs, attribution = load_spec()
+    specs = load_spec()[0]
     out_dir = check_output_dir(Path(out_dir) if out_dir else clips_dir())
-    jobs = [(s.source, partial(_read_attributed, s, attribution)) for s in specs if not s.included]
+    jobs = [(s.source, partial(_read_attributed, s)) for s in specs if not s.included]
     clips, failed = _read_each(jobs, keep_going, progress)
     return ImportResult(_write_all(clips, out_dir), failed)
