@@ -290,6 +290,30 @@ def test_distill_resume_continues_the_run(tmp_path, experts):
     assert [int(r["iteration"]) for r in rows] == [1, 2, 3, 4]
 
 
+def test_a_bf16_student_update_fits_the_labels_as_the_fp32_one_does(tmp_path, experts):
+    """bf16 autocast for the student's fit (emulated, slow but exact enough, where the CPU has
+    no bf16 instructions: a tiny network); ``bf16=None`` resolves per the CPU, as ppo.bf16."""
+    import torch
+
+    from polymimic.learn.ppo import native_bf16
+
+    for bf16 in (False, True):
+        cfg = _smoke_cfg(experts, 0.5)
+        cfg.bf16, cfg.lr, cfg.num_envs = bf16, 3e-3, 8
+        trainer = DistillTrainer(cfg, tmp_path / str(bf16), show_progress=False)
+        summary = trainer.train()
+        assert summary["update_precision"] == ("bf16" if bf16 else "fp32")
+        torch.manual_seed(0)
+        first = trainer.update()["action_mse"]
+        for _ in range(60):
+            last = trainer.update()["action_mse"]
+        assert last < 0.1 * first  # fp32 and bf16 alike: 1/50 and 1/30 here
+    cfg = _smoke_cfg(experts, 0.5)
+    cfg.bf16 = None
+    trainer = DistillTrainer(cfg, tmp_path / "none", show_progress=False)
+    assert trainer.bf16 is native_bf16(trainer.device)
+
+
 def test_distill_lr_decays_linearly_over_the_budget(tmp_path, experts):
     cfg = _smoke_cfg(experts, 0.5)
     cfg.lr, cfg.lr_final_frac, cfg.max_iterations = 1e-3, 0.1, 4

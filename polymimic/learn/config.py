@@ -129,6 +129,11 @@ class DistillConfig(RunConfig):
     lr: float = param(3e-4, "Adam learning rate", gt=0)
     lr_final_frac: float = param(1.0, "linear decay to lr * this over the budget", gt=0, le=1)
     max_grad_norm: float = param(1.0, "gradient-norm clip", gt=0)
+    # the student's fit is its iteration's largest cost (1.75 s of ~3.6 s for a 1024-512 student
+    # on 2 cores); bf16 dot products cut it to 0.5 s where the CPU has them (ppo.bf16 likewise)
+    bf16: bool | None = param(
+        False, "bf16 autocast for the student's update; none: where the CPU computes bf16 natively"
+    )
 
     def validate(self) -> None:
         """What a distillation needs beyond valid fields: an expert for every clip."""

@@ -29,7 +29,7 @@ from polymimic.learn.config import (
     config_to_dict,
     distill_config_from_dict,
 )
-from polymimic.learn.ppo import check_finite
+from polymimic.learn.ppo import check_finite, native_bf16
 from polymimic.learn.train import refuse_other_actions
 from polymimic.learn.trainer import Schedule, Trainer, to_cpu
 from polymimic.motion.clip import load_clip
@@ -183,6 +183,7 @@ class DistillTrainer(Trainer):
             self._init_from(init_checkpoint, env_cfg)
         self.student.to(self.device)
         self.opt = torch.optim.Adam(self.student.net.parameters(), lr=cfg.lr)
+        self.bf16 = native_bf16(self.device) if cfg.bf16 is None else cfg.bf16
         d = cfg.dataset_size
         self.data_obs = torch.zeros(d, self.env.obs_dim, device=self.device)
         self.data_act = torch.zeros(d, self.env.act_dim, device=self.device)
@@ -298,7 +299,9 @@ class DistillTrainer(Trainer):
             idx = torch.randint(
                 0, self.data_n, (min(cfg.batch_size, self.data_n),), device=self.device
             )
-            mean, std = self.student.act(self.data_obs[idx])
+            with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.bf16):
+                mean, std = self.student.act(self.data_obs[idx])
+            mean, std = mean.float(), std.float()  # the loss in fp32
             target = self.data_act[idx]
             nll = -gaussian_log_prob(mean, std, target).mean()
             self.opt.zero_grad(set_to_none=True)
@@ -315,6 +318,9 @@ class DistillTrainer(Trainer):
                          [*losses, *weights, actions])  # fmt: skip
         nll, mse = torch.stack(losses).mean().item(), torch.stack(mses).mean().item()
         return {"nll": nll, "action_mse": mse, "lr": lr}
+
+    def summary_extras(self) -> dict:
+        return {"update_precision": "bf16" if self.bf16 else "fp32"}  # bf16=none decides
 
     def evaluate(self) -> dict:
         return evaluate_actor(

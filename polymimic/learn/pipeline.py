@@ -265,7 +265,9 @@ _ACCAD81 = {
         "env": _STUDENT_ENV,
         "ppo": {"bf16": None},
     },
-    "distill": {"max_iterations": 1831, "eval_every": 100, "eval_trials": 8},  # 15.0 M samples
+    # 15.0 M samples; the student's fit in bf16 where the CPU has it (3.3x faster, the same
+    # held-out fit: results/bf16_distill_fit.md)
+    "distill": {"max_iterations": 1831, "eval_every": 100, "eval_trials": 8, "bf16": None},
     "finetune": {"max_samples": 2_000_000, "eval_every": 40, "eval_trials": 8},
 }
 PIPELINE_PRESETS["accad81"] = merge(PIPELINE_PRESETS["accad31"], _ACCAD81)
