@@ -5,11 +5,13 @@ what each cost: one markdown row per expert, evaluations cached by the file's sh
         [--before results/accad31/unseen_takes/accad31_trial_seed1.json] [--out FILE.md]
 
 Per expert (OUT/experts/<clip>.pt with its logs in <clip>/): samples and training wall time to
-its stop (summary.json), why it stopped, the update's precision, its nominal gt_err and robust
-success on ``--trials`` perturbed trials of each trial seed (the trainers select on trial seed
-0, which flatters them), and, with ``--before``, the warm start's robust success on the same
-clip from a `polymimic track` json (what the expert started from). Run from the data folder
-the experts were trained in (POLYMIMIC_DATA) so that their clip names resolve.
+its stop (summary.json; for an expert continued from an earlier release, its ``warm_start/``
+logs, the sum over the runs), why its last run stopped, the update's precision, its nominal
+gt_err and robust success on ``--trials`` perturbed trials of each trial seed (the trainers
+select on trial seed 0, which flatters them), and, with ``--before``, the warm start's robust
+success on the same clip from a `polymimic track` json (what the expert started from). Run
+from the data folder the experts were trained in (POLYMIMIC_DATA) so that their clip names
+resolve.
 """
 
 from __future__ import annotations
@@ -40,6 +42,16 @@ def _evaluate(ckpt: Path, clip: str, trials: int, seed: int, cache: dict) -> dic
     return cache[key]
 
 
+def _warm_start_chain(logs: Path) -> list[dict]:
+    """The summaries of an expert's release and of the releases it was continued from
+    (``warm_start/``, nested by scripts/release_expert_run.py), newest first."""
+    chain = []
+    while (logs / "summary.json").is_file():
+        chain.append(json.loads((logs / "summary.json").read_text()))
+        logs = logs / "warm_start"
+    return chain
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("experts", type=Path)
@@ -64,21 +76,24 @@ def main() -> None:
     for ckpt in sorted(args.experts.glob("*.pt")):
         clip, logs = ckpt.stem, ckpt.with_suffix("")
         summary = json.loads((logs / "summary.json").read_text())
+        chain = _warm_start_chain(logs)  # a continued expert: what its releases cost in all
+        samples = sum(s["samples"] for s in chain)
+        wall = sum(s["wall_s"] for s in chain)
         evals = [_evaluate(ckpt, clip, args.trials, s, cache) for s in args.trial_seeds]
         cache_file.write_text(json.dumps(cache, indent=1))
         start = before.get(clip)
         nominal = evals[0]
         lines.append(
             f"| {clip} | {'-' if start is None else f'{start:.2f}'} | "
-            f"{summary['samples'] / 1e6:.2f} M | {summary['wall_s']:.0f} | "
-            f"{summary['stop_reason']} | "
+            f"{samples / 1e6:.2f} M | {wall:.0f} | "
+            f"{summary['stop_reason']}{f' ({len(chain)} runs)' if len(chain) > 1 else ''} | "
             f"{summary.get('update_precision', 'fp32')} | "
             f"{nominal['gt_err']:.3f}{'' if nominal['success'] else ' (falls)'} | "
             + " | ".join(f"{e['robust_success']:.2f}" for e in evals)
             + " |"
         )
-        totals["samples"] += summary["samples"]
-        totals["wall"] += summary["wall_s"]
+        totals["samples"] += samples
+        totals["wall"] += wall
         totals["n"] += 1
     head = (
         f"{totals['n']} experts, {totals['samples'] / 1e6:.2f} M samples, "

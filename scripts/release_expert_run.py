@@ -5,7 +5,8 @@ pipeline's expert for its clip, keeping the old release's logs beside the new on
 
 RUN's best checkpoint becomes OUT/experts/CLIP.pt (slim, as the pipeline releases); its
 config, metrics and summary go to OUT/experts/CLIP/, the old release's logs to
-OUT/experts/CLIP/warm_start/ (the run was warm-started from that release), and any
+OUT/experts/CLIP/warm_start/ (the run was warm-started from that release; a release continued
+twice keeps the chain: warm_start/warm_start/ ...), and any
 RUN/eval_seed<S>.json/.csv (`polymimic eval --trial-seed S --out RUN/eval_seed<S>`) to
 OUT/experts/CLIP/eval_robust_seed<S>.*. The stage-1 row is dropped, so the next `polymimic
 pipeline` into OUT evaluates the new expert; runs distilled from the old one are refused
@@ -30,12 +31,14 @@ def main() -> None:
     if not (args.run / "checkpoints" / "best.pt").is_file():
         raise SystemExit(f"{args.run}: no checkpoints/best.pt")
     _, logs = release_paths(args.out, args.clip, "expert")
-    if logs.is_dir():
+    if logs.is_dir():  # the old release's logs, with its own warm starts' inside: a chain
         previous = logs / "warm_start"
-        previous.mkdir(exist_ok=True)
+        if previous.is_dir():
+            previous = previous.rename(logs / ".warm_start_old")
+        (logs / "warm_start").mkdir()
         for f in logs.iterdir():
-            if f.is_file():
-                shutil.move(f, previous / f.name)
+            if f.is_file() or f == previous:
+                shutil.move(f, logs / "warm_start" / ("warm_start" if f == previous else f.name))
     print("released", release_run(args.run, args.out, args.clip, "expert"))
     for f in sorted(args.run.glob("eval_seed*.*")):
         shutil.copyfile(f, logs / f.name.replace("eval_seed", "eval_robust_seed"))
