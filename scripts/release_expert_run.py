@@ -33,8 +33,7 @@ def main() -> None:
     _, logs = release_paths(args.out, args.clip, "expert")
     if logs.is_dir():  # the old release's logs, with its own warm starts' inside: a chain
         previous = logs / "warm_start"
-        if previous.is_dir():
-            previous = previous.rename(logs / ".warm_start_old")
+        previous = previous.rename(logs / ".warm_start_old") if previous.is_dir() else None
         (logs / "warm_start").mkdir()
         for f in logs.iterdir():
             if f.is_file() or f == previous:
