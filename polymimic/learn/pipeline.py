@@ -256,8 +256,8 @@ PIPELINE_PRESETS["accad31_leave_out"] = merge(
 # training-time ones (model selection, trial seed 0) are rarer and at 8 trials.
 # The experts' training episodes end at 0.5 m of per-body error, not 0.25: stand_to_run_backwards,
 # which reached 9 of 32 unseen trials in 2 M samples at 0.25, tracked 32 of 32 after 0.41 M more
-# at 0.5 (16 of 16 unseen; results/accad81/expert_ab_term05.md); the first 27 experts of this
-# preset were trained at 0.25.
+# at 0.5 (16 of 16 unseen; results/accad81/expert_ab_term05.md). 22 released experts of this
+# preset, which reached their goal at 0.25, were trained so (their config.json says it).
 _ACCAD81 = {
     "clips": ("accad81",),
     "expert_init": "accad31",
