@@ -75,8 +75,8 @@ def main() -> None:
     totals = {"samples": 0, "wall": 0.0, "n": 0}
     for ckpt in sorted(args.experts.glob("*.pt")):
         clip, logs = ckpt.stem, ckpt.with_suffix("")
-        summary = json.loads((logs / "summary.json").read_text())
         chain = _warm_start_chain(logs)  # a continued expert: what its releases cost in all
+        summary = chain[0]
         samples = sum(s["samples"] for s in chain)
         wall = sum(s["wall_s"] for s in chain)
         evals = [_evaluate(ckpt, clip, args.trials, s, cache) for s in args.trial_seeds]

@@ -31,13 +31,10 @@ def main() -> None:
     if not (args.run / "checkpoints" / "best.pt").is_file():
         raise SystemExit(f"{args.run}: no checkpoints/best.pt")
     _, logs = release_paths(args.out, args.clip, "expert")
-    if logs.is_dir():  # the old release's logs, with its own warm starts' inside: a chain
-        previous = logs / "warm_start"
-        previous = previous.rename(logs / ".warm_start_old") if previous.is_dir() else None
-        (logs / "warm_start").mkdir()
-        for f in logs.iterdir():
-            if f.is_file() or f == previous:
-                shutil.move(f, logs / "warm_start" / ("warm_start" if f == previous else f.name))
+    if logs.is_dir():  # the old release's logs, its own warm starts inside: a chain
+        old = logs.rename(logs.with_name(f".{logs.name}_old"))
+        logs.mkdir()
+        old.rename(logs / "warm_start")
     print("released", release_run(args.run, args.out, args.clip, "expert"))
     for f in sorted(args.run.glob("eval_seed*.*")):
         shutil.copyfile(f, logs / f.name.replace("eval_seed", "eval_robust_seed"))

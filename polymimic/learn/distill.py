@@ -29,7 +29,7 @@ from polymimic.learn.config import (
     config_to_dict,
     distill_config_from_dict,
 )
-from polymimic.learn.ppo import check_finite, native_bf16
+from polymimic.learn.ppo import check_finite, use_bf16
 from polymimic.learn.train import refuse_other_actions
 from polymimic.learn.trainer import Schedule, Trainer, to_cpu
 from polymimic.motion.clip import load_clip
@@ -183,7 +183,7 @@ class DistillTrainer(Trainer):
             self._init_from(init_checkpoint, env_cfg)
         self.student.to(self.device)
         self.opt = torch.optim.Adam(self.student.net.parameters(), lr=cfg.lr)
-        self.bf16 = native_bf16(self.device) if cfg.bf16 is None else cfg.bf16
+        self.bf16 = use_bf16(cfg.bf16, self.device)
         d = cfg.dataset_size
         self.data_obs = torch.zeros(d, self.env.obs_dim, device=self.device)
         self.data_act = torch.zeros(d, self.env.act_dim, device=self.device)

@@ -62,6 +62,11 @@ def native_bf16(device: torch.device) -> bool:
     return bool(caps.get("avx512_bf16") or caps.get("amx_bf16"))
 
 
+def use_bf16(setting: bool | None, device: torch.device) -> bool:
+    """A ``bf16`` setting (ppo.bf16, distill.bf16) resolved: None means :func:`native_bf16`."""
+    return native_bf16(device) if setting is None else setting
+
+
 def all_finite(tensors) -> bool:
     """Whether every tensor holds only finite numbers on every rank: the same answer on each
     rank (one all-reduce), so that all stop together."""
@@ -152,7 +157,7 @@ class PPO:
         self.actor, self.critic, self.cfg = actor, critic, cfg
         # the learner's device: the actor's (cpu, or the simulator's cuda:K)
         self.device = next(actor.parameters()).device
-        self.bf16 = native_bf16(self.device) if cfg.bf16 is None else cfg.bf16
+        self.bf16 = use_bf16(cfg.bf16, self.device)
         # fused: one kernel per step for all tensors, 5x cheaper on the CPU than the default
         # per-tensor loop (the same Adam; last-bit rounding differs)
         fused = self.device.type in ("cpu", "cuda")
